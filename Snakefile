@@ -1,0 +1,22 @@
+# hifihead: RGB-D selfie -> riggable 3D head. One rule file per concern under rules/.
+#   snakemake --cores 2                      all configured captures, as far as stages exist
+#   snakemake --cores 2 --config results=out a different results folder
+# Cluster runs use an executor plugin and a profile, unchanged (see README).
+
+from snakemake.utils import min_version, validate
+
+min_version("9.0")
+
+configfile: "config.yaml"
+validate(config, "data_schema/config.schema.json")
+
+include: "rules/common.smk"
+include: "rules/model.smk"
+include: "rules/ingest.smk"
+
+
+rule all:
+    default_target: True
+    input:
+        MODEL_DIR,
+        expand(rules.ingest.output.capture, capture=list(config["captures"])),

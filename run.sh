@@ -1,0 +1,73 @@
+#!/usr/bin/env bash
+# Set up everything hifihead needs on this machine, then run the main job or the tests.
+#   ./run.sh demo    set up, then run the Snakemake DAG on the demo capture
+#   ./run.sh test    set up, then run the whole test suite
+#   ./run.sh setup   set up only
+# Idempotent: each step is skipped when its result is already in place.
+set -euo pipefail
+cd "$(dirname "$0")"
+ROOT=$PWD
+VENV=${HIFIHEAD_VENV:-$ROOT/.venv}
+PY=${HIFIHEAD_PYTHON:-python3.11}
+
+log() { printf '[run.sh] %s\n' "$*" >&2; }
+
+# 1. System packages (Debian): open3d needs libusb at import, OpenCV and Open3D need libGL/libgomp.
+system_packages() {
+  local need=() pkg
+  for pkg in libusb-1.0-0 libgomp1 libgl1 xz-utils curl ca-certificates; do
+    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
+  done
+  [ ${#need[@]} -eq 0 ] && return
+  command -v apt-get >/dev/null || { log "missing system packages ${need[*]} and no apt-get: install them"; exit 1; }
+  local sudo=""; [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  log "installing system packages: ${need[*]}"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq --no-install-recommends "${need[@]}" >/dev/null
+}
+
+# 2. Python environment: pinned packages from requirements.lock, torch held at the CPU build.
+python_env() {
+  command -v "$PY" >/dev/null || PY=python3
+  local stamp="$VENV/.hifihead-stamp" want
+  want=$(cat requirements.lock constraints.txt pyproject.toml | sha256sum | cut -c1-16)
+  if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/hifihead" ]; then return; fi
+  log "creating the Python environment in $VENV (a few minutes the first time)"
+  [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
+  "$VENV/bin/python" -m pip install -q --upgrade pip
+  "$VENV/bin/python" -m pip install -q -r requirements.lock -c constraints.txt
+  "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e .
+  echo "$want" > "$stamp"
+}
+
+# 3. The ICT Face Model Light: $HIFIHEAD_ICT_FACEKIT, else ../shared/data, else GitHub.
+ICT_COMMIT=da5f95a607f5e6b37755b38d3385d7f2853732e5
+ict_source() {
+  if [ -n "${HIFIHEAD_ICT_FACEKIT:-}" ]; then echo "$HIFIHEAD_ICT_FACEKIT"; return; fi
+  local shared="$ROOT/../shared/data/ict-facekit/ict-facekit-light.tar.xz"
+  if [ -f "$shared" ]; then echo "$shared"; return; fi
+  local dl="$ROOT/data/downloads/ICT-FaceKit-$ICT_COMMIT.tar.gz"
+  if [ ! -f "$dl" ]; then
+    log "downloading ICT-FaceKit ($ICT_COMMIT) from GitHub"
+    mkdir -p "$(dirname "$dl")"
+    curl -fL --retry 3 -o "$dl.part" "https://github.com/ICT-VGL/ICT-FaceKit/archive/$ICT_COMMIT.tar.gz"
+    mv "$dl.part" "$dl"
+  fi
+  echo "$dl"
+}
+
+model() {
+  [ -f "$ROOT/models/ict/model.json" ] && return
+  local src; src=$(ict_source)
+  log "importing the ICT Face Model from $src"
+  "$VENV/bin/hifihead" model import-ict "$src" --out "$ROOT/models/ict"
+}
+
+setup() { system_packages; python_env; model; }
+
+case "${1:-}" in
+  setup) setup ;;
+  demo)  setup; shift; "$VENV/bin/snakemake" --cores 2 "$@" ;;
+  test)  setup; shift; "$VENV/bin/python" -m pytest -q "$@" ;;
+  *) echo "usage: ./run.sh demo|test|setup [extra args for snakemake or pytest]" >&2; exit 2 ;;
+esac

@@ -1,0 +1,1 @@
+"""Morphable-model packages: import, storage and topology-derived data."""
