@@ -40,34 +40,17 @@ python_env() {
   echo "$want" > "$stamp"
 }
 
-# 3. The ICT Face Model Light: $HIFIHEAD_ICT_FACEKIT, else ../shared/data, else GitHub.
-ICT_COMMIT=da5f95a607f5e6b37755b38d3385d7f2853732e5
-ict_source() {
-  if [ -n "${HIFIHEAD_ICT_FACEKIT:-}" ]; then echo "$HIFIHEAD_ICT_FACEKIT"; return; fi
-  local shared="$ROOT/../shared/data/ict-facekit/ict-facekit-light.tar.xz"
-  if [ -f "$shared" ]; then echo "$shared"; return; fi
-  local dl="$ROOT/data/downloads/ICT-FaceKit-$ICT_COMMIT.tar.gz"
-  if [ ! -f "$dl" ]; then
-    log "downloading ICT-FaceKit ($ICT_COMMIT) from GitHub"
-    mkdir -p "$(dirname "$dl")"
-    curl -fL --retry 3 -o "$dl.part" "https://github.com/ICT-VGL/ICT-FaceKit/archive/$ICT_COMMIT.tar.gz"
-    mv "$dl.part" "$dl"
-  fi
-  echo "$dl"
+# 3. ICT-FaceKit: $HIFIHEAD_ICT_FACEKIT, else ../shared/data, else downloaded from GitHub
+#    (the workflow imports it into models/ict; see `hifihead model fetch-ict --help`).
+ict_facekit() {
+  "$VENV/bin/hifihead" model fetch-ict --download-dir "$ROOT/data/downloads" >/dev/null
 }
 
-model() {
-  [ -f "$ROOT/models/ict/model.json" ] && return
-  local src; src=$(ict_source)
-  log "importing the ICT Face Model from $src"
-  "$VENV/bin/hifihead" model import-ict "$src" --out "$ROOT/models/ict"
-}
-
-setup() { system_packages; python_env; model; }
+setup() { system_packages; python_env; ict_facekit; }
 
 case "${1:-}" in
   setup) setup ;;
-  demo)  setup; shift; "$VENV/bin/snakemake" --cores 2 "$@" ;;
-  test)  setup; shift; "$VENV/bin/python" -m pytest -q "$@" ;;
+  demo)  setup; shift; PATH="$VENV/bin:$PATH" snakemake --cores 2 "$@" ;;
+  test)  setup; shift; PATH="$VENV/bin:$PATH" python -m pytest -q "$@" ;;
   *) echo "usage: ./run.sh demo|test|setup [extra args for snakemake or pytest]" >&2; exit 2 ;;
 esac

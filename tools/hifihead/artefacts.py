@@ -168,7 +168,8 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
         out = oiio.ImageOutput.create(str(tmp))
         if out is None or not out.open(str(tmp), spec):
             raise OSError(f"{path}: cannot open EXR for writing: {oiio.geterror()}")
-        ok = out.write_image(data)
+        # OpenImageIO 3.2 writes a 2-D array's pixels scrambled; (H, W, C) writes them right
+        ok = out.write_image(data.reshape(h, w, c))
         out.close()
         if not ok:
             raise OSError(f"{path}: EXR write failed: {oiio.geterror()}")

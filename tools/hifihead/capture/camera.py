@@ -86,6 +86,18 @@ def _rotated_distortion(dist: tuple[float, ...], d: int) -> tuple[float, ...]:
     return (dist[0], dist[1], *p, *dist[4:])
 
 
+def rotation_matrix(degrees_cw: int) -> np.ndarray:
+    """3x3 rotation taking camera coordinates of an image to those of the same image turned
+    ``degrees_cw`` clockwise (a roll of the camera about its optical axis), consistent with
+    ``Intrinsics.rotated`` and ``rotate_image``."""
+    d = degrees_cw % 360
+    if d % 90:
+        raise ValueError(f"rotation must be a multiple of 90 degrees, got {degrees_cw}")
+    # turning the image 90 degrees clockwise sends (X, Y, Z) to (-Y, X, Z)
+    quarter = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    return np.linalg.matrix_power(quarter, d // 90)
+
+
 def rotate_image(img: np.ndarray, degrees_cw: int) -> np.ndarray:
     """Rotate an (H, W[, C]) image clockwise by a multiple of 90 degrees (matches ``Intrinsics.rotated``)."""
     d = degrees_cw % 360
