@@ -30,12 +30,13 @@ system_packages() {
 python_env() {
   command -v "$PY" >/dev/null || PY=python3
   local stamp="$VENV/.hifihead-stamp" want
-  want=$(cat requirements.lock constraints.txt pyproject.toml | sha256sum | cut -c1-16)
+  want=$(cat requirements.lock requirements-nodeps.txt constraints.txt pyproject.toml | sha256sum | cut -c1-16)
   if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x "$VENV/bin/hifihead" ]; then return; fi
   log "creating the Python environment in $VENV (a few minutes the first time)"
   [ -x "$VENV/bin/python" ] || "$PY" -m venv "$VENV"
   "$VENV/bin/python" -m pip install -q --upgrade pip
   "$VENV/bin/python" -m pip install -q -r requirements.lock -c constraints.txt
+  "$VENV/bin/python" -m pip install -q --no-deps -r requirements-nodeps.txt
   "$VENV/bin/python" -m pip install -q --no-deps --no-build-isolation -e .
   echo "$want" > "$stamp"
 }

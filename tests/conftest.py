@@ -22,6 +22,25 @@ def shared(*parts: str) -> Path:
     return p
 
 
+@pytest.fixture(scope="session")
+def ict_model_dir(tmp_path_factory) -> Path:
+    """The ICT model package, imported once per test session from the shared tarball."""
+    from hifihead.model import ict
+
+    src = shared("ict-facekit", "ict-facekit-light.tar.xz")
+    out = tmp_path_factory.mktemp("models") / "ict"
+    ict.import_ict(src, out)
+    return out
+
+
+@pytest.fixture(scope="session")
+def ict_model(ict_model_dir):
+    """The imported ICT model, loaded (bases memory-mapped)."""
+    from hifihead.model import package
+
+    return package.load(ict_model_dir)
+
+
 @pytest.fixture
 def run_cli():
     """Run ``hifihead ARGS...`` in-process; returns click's Result (exit_code, output, stderr)."""

@@ -8,18 +8,9 @@ import tarfile
 import numpy as np
 import pytest
 
-from hifihead.model import ict, package
+from hifihead.model import ict
 
 from conftest import shared
-
-
-@pytest.fixture(scope="session")
-def ict_model(tmp_path_factory):
-    """The ICT model imported once per test session from the shared tarball."""
-    src = shared("ict-facekit", "ict-facekit-light.tar.xz")
-    out = tmp_path_factory.mktemp("models") / "ict"
-    ict.import_ict(src, out)
-    return package.load(out)
 
 
 def test_counts_and_units(ict_model):

@@ -1,0 +1,1 @@
+"""Rendering: ray-cast visibility, UV-space rasterisation and shading on the CPU."""

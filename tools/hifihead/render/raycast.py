@@ -1,0 +1,84 @@
+"""Visibility by ray casting (Open3D's Embree-backed scene): which triangle each pixel sees.
+
+This is the non-differentiable half of a deferred renderer: it yields, per pixel, the
+triangle id, barycentric coordinates and depth; colour, normals and anything else are then
+interpolated from per-vertex or per-corner attributes with ``interpolate``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from ..capture.camera import Intrinsics
+
+
+@dataclass
+class Fragments:
+    """What each pixel of an (H, W) image sees.
+
+    triangle: (H, W) int64 index into the triangles, -1 where no surface is hit.
+    bary: (H, W, 3) float32 barycentric weights of the triangle's three corners (0 where no hit).
+    depth: (H, W) float32 z in metres along the optical axis (0 where no hit).
+    """
+
+    triangle: np.ndarray
+    bary: np.ndarray
+    depth: np.ndarray
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.triangle >= 0
+
+    def hits(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Compact form of the M pixels that hit something: flat pixel indices (M,),
+        triangle ids (M,) and barycentrics (M, 3). Shading only these is much cheaper than
+        working on whole images."""
+        pix = np.flatnonzero(self.triangle >= 0)
+        return pix, self.triangle.reshape(-1)[pix], self.bary.reshape(-1, 3)[pix]
+
+
+def pixel_rays(K: Intrinsics) -> np.ndarray:
+    """(H, W, 3) ray directions (x, y, 1) through pixel centres: the hit distance along a
+    direction with unit z is the depth z itself."""
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
+    return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+
+
+def raycast(vertices: np.ndarray, triangles: np.ndarray, K: Intrinsics) -> Fragments:
+    """Render visibility of a mesh given in camera coordinates (OpenCV, metres).
+
+    vertices: (N, 3) float, camera frame; triangles: (F, 3) int; K: pinhole intrinsics
+    (distortion ignored: the rendered image is the undistorted one).
+    """
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(triangles, np.uint32)))
+    dirs = pixel_rays(K)
+    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    t = hit["t_hit"].numpy()
+    ok = np.isfinite(t)
+    tri = np.where(ok, hit["primitive_ids"].numpy().astype(np.int64), -1)
+    uv = hit["primitive_uvs"].numpy()
+    bary = np.stack([1.0 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], axis=-1)
+    bary[~ok] = 0
+    return Fragments(tri, bary.astype(np.float32), np.where(ok, t, 0).astype(np.float32))
+
+
+def interpolate(triangle: np.ndarray, bary: np.ndarray, corner_values: np.ndarray) -> np.ndarray:
+    """Interpolate per-corner values (F, 3, C) at M hits (``Fragments.hits``): (M, C)."""
+    c = corner_values[triangle]
+    return bary[:, 0, None] * c[:, 0] + bary[:, 1, None] * c[:, 1] + bary[:, 2, None] * c[:, 2]
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals (N, 3) of a triangle mesh."""
+    v = np.asarray(vertices, np.float64)
+    fn = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
+    n = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(n, triangles[:, k], fn)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
