@@ -12,6 +12,7 @@ validate(config, "data_schema/config.schema.json")
 
 include: "rules/common.smk"
 include: "rules/model.smk"
+include: "rules/synth.smk"
 include: "rules/ingest.smk"
 
 
@@ -20,3 +21,4 @@ rule all:
     input:
         MODEL_DIR,
         expand(rules.ingest.output.capture, capture=list(config["captures"])),
+        expand(rules.select_frames.output.views, capture=list(config["captures"])),

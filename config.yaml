@@ -12,12 +12,69 @@ model:
   # Where the imported model package is written.
   package: models/ict
 
+# The embedded demo: one synthetic population head rendered as an iPhone TrueDepth capture
+# (a Record3D .r3d in landscape, as the phone stores it), with its ground truth beside it.
+demo:
+  folder: data/demo
+  seed: 7
+  resolution: 1024   # albedo / normal map size of the demo head
+  frames: 240
+
 # Captures to process: name -> input files and how to read them.
 captures:
-  # Until the simulated demo capture exists: real iPhone portrait stills (front and chin up).
   demo:
-    source:
-      - ../shared/data/iphone-portrait-depth/heic_face_data.heic
-      - ../shared/data/iphone-portrait-depth/heic_depth_data.heic
+    source: data/demo/demo.r3d
     format: auto      # auto | record3d | portrait | hifi3dface-folder | rgbd-folder
     rotate: auto      # auto | 0 | 90 | 180 | 270 (degrees clockwise that turn frames upright)
+
+# select-frames: the paper's two-stage frame selection (schema: data_schema/config.schema.json).
+# Angles in degrees (yaw > 0: the subject turns to their left; pitch > 0: chin up), lengths in
+# metres. These are the code's defaults (hifihead/frames/settings.py); any key may be left out.
+select_frames:
+  # pose groups: centre pose and the window a frame's rough pose must lie in; more (finer)
+  # groups may be added, "front" is required
+  groups:
+    front: {yaw: 0.0, pitch: 0.0, yaw_range: [-10.0, 10.0], pitch_range: [-10.0, 10.0]}
+    left: {yaw: 30.0, pitch: 0.0, yaw_range: [15.0, 50.0], pitch_range: [-12.0, 12.0]}
+    right: {yaw: -30.0, pitch: 0.0, yaw_range: [-50.0, -15.0], pitch_range: [-12.0, 12.0]}
+    up: {yaw: 0.0, pitch: 18.0, yaw_range: [-12.0, 12.0], pitch_range: [8.0, 40.0]}
+  screening:
+    max_abs_yaw: 70.0
+    max_abs_pitch: 50.0
+    max_abs_roll: 35.0
+    max_reprojection: 0.08         # median PnP residual / face size
+    eye_open_min: 0.15             # lid gap / eye width of the nearer eye
+    eye_open_relative: 0.85        # video: ... and at least this times that of similar poses
+    eye_reference_deg: 10.0        # video: "similar": within this many degrees (yaw, pitch)
+    mouth_open_max: 0.18           # inner-lip gap / mouth width
+    face_size_range: [0.5, 2.0]    # video: landmark box area / the capture's median
+    keep_per_group: 20             # frames nearest each group's centre (paper: 10-30)
+    window_margin_deg: 5.0         # video: frames must be this far inside a window
+    stills_front_slack_deg: 5.0    # stills: the front still may be this far outside its window
+  depth:
+    range_m: [0.2, 1.0]            # paper 0.4-1, its code 0.1-1; real portraits sit at 0.30-0.39
+    bilateral_diameter: 5
+    bilateral_sigma_m: 0.01
+    bilateral_sigma_px: 2.0
+    edge_jump_m: 0.02              # flying-pixel removal
+    fill_radius_px: 3              # only holes enclosed within this radius are filled
+    fill_max_spread_m: 0.01
+  selection:
+    blur_sigma_px: 1.0             # LoG on the face crop resampled to blur_crop_px wide
+    blur_crop_px: 192
+    blur_relative_min: 0.6         # video: sharpness below this times the group median = blurred
+    ransac_iterations: 200
+    ransac_sample: 4
+    ransac_threshold_m: 0.006
+    min_inliers: 12
+    min_inlier_fraction: 0.6
+    max_inlier_drop: 0.08          # video: non-rigid also when this far below the group's median
+    jaw_relative_max: 1.03         # video: mouth open when chin-to-nose-bridge (3D) > this x group median
+    min_landmarks_3d: 15
+    visibility_min_cos: 0.3
+    icp: true                      # refine relative poses by ICP on the face's depth
+    icp_max_distance_m: 0.004
+    seed: 0
+  detector: mediapipe
+  tracking: true                   # video: MediaPipe tracks between frames
+  workers: 2                       # landmark detection processes

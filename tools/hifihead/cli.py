@@ -8,7 +8,7 @@ import click
 
 from . import __version__
 from .errors import InputError
-from .stages import ingest, model
+from .stages import ingest, model, synth
 
 
 class _Group(click.Group):
@@ -35,6 +35,7 @@ def cli() -> None:
 
 cli.add_command(model.model)
 cli.add_command(ingest.ingest)
+cli.add_command(synth.synth)
 
 
 def main() -> None:

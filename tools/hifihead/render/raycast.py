@@ -47,18 +47,24 @@ def pixel_rays(K: Intrinsics) -> np.ndarray:
     return np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
 
 
-def raycast(vertices: np.ndarray, triangles: np.ndarray, K: Intrinsics) -> Fragments:
+def camera_rays(K: Intrinsics) -> o3d.core.Tensor:
+    """(H, W, 6) rays from the camera centre through every pixel, ready for ``raycast``."""
+    dirs = pixel_rays(K)
+    return o3d.core.Tensor(np.ascontiguousarray(np.concatenate([np.zeros_like(dirs), dirs], axis=-1)))
+
+
+def raycast(vertices: np.ndarray, triangles: np.ndarray, K: Intrinsics,
+            rays: o3d.core.Tensor | None = None) -> Fragments:
     """Render visibility of a mesh given in camera coordinates (OpenCV, metres).
 
     vertices: (N, 3) float, camera frame; triangles: (F, 3) int; K: pinhole intrinsics
-    (distortion ignored: the rendered image is the undistorted one).
+    (distortion ignored: the rendered image is the undistorted one); rays: ``camera_rays(K)``,
+    to reuse across frames.
     """
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, np.float32)),
                         o3d.core.Tensor(np.ascontiguousarray(triangles, np.uint32)))
-    dirs = pixel_rays(K)
-    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=-1)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    hit = scene.cast_rays(camera_rays(K) if rays is None else rays)
     t = hit["t_hit"].numpy()
     ok = np.isfinite(t)
     tri = np.where(ok, hit["primitive_ids"].numpy().astype(np.int64), -1)

@@ -18,9 +18,10 @@ from ..model.obj import read_obj, triangulate
 from ..model.package import MorphableModel
 from .sensor import srgb_decode
 
-# ICT parts drawn by a game engine as transparent overlays: not part of the visible surface.
+# ICT parts a game engine draws as transparent overlays or alpha-tested strips (the lashes):
+# drawn opaque they would put dark shells around the eyes, so they are left out.
 _OVERLAY_PARTS = ("eye_occlusion_left", "eye_occlusion_right", "eye_blend_left", "eye_blend_right",
-                  "lacrimal_left", "lacrimal_right")
+                  "lacrimal_left", "lacrimal_right", "eyelashes_left", "eyelashes_right")
 
 
 @dataclass
@@ -92,6 +93,23 @@ def head_from_model(model: MorphableModel, vertices: np.ndarray, albedo: np.ndar
         face_vertices=np.array(model.vertex_sets["face_narrow"]), kind=kind, source=source,
         topology=model.manifest.get("name", "model"), expressions=np.asarray(model.expressions),
         expression_names=list(model.expression_names), albedo_path=albedo_path)
+
+
+def head_from_subject(subject_dir: str | Path, model: MorphableModel) -> SimHead:
+    """A population subject (``DATASET/subjects/NNNN``, see ``synth.population``) ready to render.
+
+    The mesh's per-vertex colours colour everything outside the face UV tile (eyes, teeth,
+    mouth, back of the head); the albedo map covers the face.
+    """
+    subject_dir = Path(subject_dir)
+    mesh = artefacts.read_ply(subject_dir / "mesh.ply")
+    if len(mesh["vertices"]) != model.n_vertices or "colors" not in mesh:
+        raise InputError(subject_dir / "mesh.ply", f"expected {model.n_vertices} coloured vertices in the model's topology")
+    albedo_path = subject_dir / "albedo.exr"
+    albedo = artefacts.read_exr(albedo_path)
+    colors = srgb_decode(mesh["colors"].astype(np.float32) / 255.0).astype(np.float32)
+    return head_from_model(model, mesh["vertices"].astype(np.float64), albedo[..., :3], {}, (0.0, 0.0, 0.0),
+                           "population", str(subject_dir), albedo_path=albedo_path, vertex_colors=colors)
 
 
 def _mtl_texture(obj_path: Path, data: bytes) -> Path | None:

@@ -76,26 +76,26 @@ def degrade_depth(depth: np.ndarray, normal_cos: np.ndarray, sensor: DepthSensor
 
     normal_cos: (H, W) |cos| of the angle between the surface normal and the viewing ray.
     """
-    z = depth.astype(np.float64).copy()
+    z = depth.astype(np.float32)
     valid = z > 0
     # silhouettes: pixels next to a large depth jump (4-neighbourhood)
-    zp = np.pad(np.where(valid, z, 10.0), 1, mode="edge")
+    zp = np.pad(np.where(valid, z, np.float32(10.0)), 1, mode="edge")
     jump = np.zeros_like(valid)
     for dy, dx in ((0, 1), (1, 0), (0, -1), (-1, 0)):
         jump |= np.abs(zp[1 + dy:1 + dy + z.shape[0], 1 + dx:1 + dx + z.shape[1]] - zp[1:-1, 1:-1]) > sensor.silhouette_jump_m
     jump &= valid
     # flying pixels: mixed foreground/background depth along silhouettes
     far = cv2.dilate(np.where(valid, z, 0).astype(np.float32), np.ones((3, 3), np.uint8))
-    flying = jump & (rng.random(z.shape) < sensor.flying_fraction)
-    t = rng.random(z.shape)
+    flying = jump & (rng.random(z.shape, dtype=np.float32) < sensor.flying_fraction)
+    t = rng.random(z.shape, dtype=np.float32)
     z = np.where(flying, z * (1 - t) + far * t, z)
     holes = jump & ~flying
     # grazing angles: certain dropout below the threshold, likely just above it
     p_drop = np.clip((2 * sensor.grazing_cos - normal_cos) / sensor.grazing_cos, 0, 1)
-    holes |= valid & (rng.random(z.shape) < p_drop)
+    holes |= valid & (rng.random(z.shape, dtype=np.float32) < p_drop)
     # noise grows with z^2; slightly correlated over neighbouring pixels, as after the sensor's filtering
-    noise = cv2.GaussianBlur(rng.standard_normal(z.shape).astype(np.float32), (0, 0), 0.8) * 1.9
-    z = z + sensor.noise_k * z * z * noise
+    noise = cv2.GaussianBlur(rng.standard_normal(z.shape, dtype=np.float32), (0, 0), 0.8) * 1.9
+    z = z + np.float32(sensor.noise_k) * z * z * noise
     # quantisation in disparity
     with np.errstate(divide="ignore"):
         disp = np.where(z > 0, 1.0 / z, 0)

@@ -23,7 +23,7 @@ from .. import artefacts
 from ..capture.camera import Intrinsics, rotate_image, rotation_matrix
 from ..capture.folder import CaptureWriter
 from ..progress import progress
-from ..render.raycast import interpolate, pixel_rays, raycast, vertex_normals
+from ..render.raycast import camera_rays, interpolate, pixel_rays, raycast, vertex_normals
 from . import sensor as sensors
 from . import trajectory
 from .scene import SimHead
@@ -143,6 +143,7 @@ class _Plan:
     torso_color: np.ndarray
     rays: np.ndarray               # (H*W, 3) unit viewing rays
     rest_normals: np.ndarray
+    camera_rays: Any = None        # the same rays for the ray caster (an Open3D tensor)
 
 
 def _plan(head: SimHead, cfg: SimConfig) -> _Plan:
@@ -166,7 +167,7 @@ def _plan(head: SimHead, cfg: SimConfig) -> _Plan:
                  pivot=face_point - np.array([0.0, 0.03, 0.09]),  # the neck: below and behind the face
                  torso_v=torso_v, torso_t=torso_t.astype(np.int64),
                  torso_color=(0.1 + 0.5 * rng.random(3)).astype(np.float32), rays=rays,
-                 rest_normals=vertex_normals(head.vertices, head.triangles))
+                 rest_normals=vertex_normals(head.vertices, head.triangles), camera_rays=camera_rays(K))
 
 
 def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str, Any]:
@@ -188,7 +189,7 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
     n_cam = (normals_model @ T[:3, :3].T).astype(np.float32)
     n_head = len(head.triangles)
     frags = raycast(np.concatenate([v_cam, plan.torso_v]),
-                    np.concatenate([head.triangles, plan.torso_t + len(v_cam)]), K)
+                    np.concatenate([head.triangles, plan.torso_t + len(v_cam)]), K, plan.camera_rays)
     pix, tri, bary = frags.hits()
     on_head = tri < n_head
 

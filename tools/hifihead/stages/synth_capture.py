@@ -1,0 +1,49 @@
+"""``hifihead synth capture``: render a simulated RGB-D selfie capture with ground truth."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import click
+
+
+
+@click.command("capture")
+@click.option("--subject", required=True, type=click.Path(path_type=Path),
+              help="A population subject folder (DATASET/subjects/NNNN) to render.")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package: expressions for population heads, landmarks for external ones.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Capture folder to write.")
+@click.option("--truth", required=True, type=click.Path(path_type=Path), help="Ground-truth folder to write (kept apart from the capture).")
+@click.option("--r3d", type=click.Path(path_type=Path), help="Also write the capture as a Record3D .r3d file.")
+@click.option("--frames", type=click.IntRange(1, 2000), default=240, show_default=True, help="Number of frames (30 fps).")
+@click.option("--distance", type=click.FloatRange(0.3, 1.2), default=0.45, show_default=True, help="Camera-to-face distance, m.")
+@click.option("--landscape/--portrait", default=False, show_default=True,
+              help="Store frames in the TrueDepth sensor's landscape orientation, as an iPhone does.")
+@click.option("--blur-fraction", type=click.FloatRange(0, 1), default=0.1, show_default=True, help="Share of motion-blurred frames.")
+@click.option("--blinks", type=click.IntRange(0, 20), default=2, show_default=True, help="Eye blinks (heads with expression shapes).")
+@click.option("--mouth-openings", type=click.IntRange(0, 20), default=1, show_default=True, help="Brief jaw openings.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True, help="Processes rendering frames.")
+def capture(subject, model_dir, out, truth, r3d, frames, distance, landscape, blur_fraction,
+            blinks, mouth_openings, seed, workers) -> None:
+    """Render a simulated selfie capture following the paper's protocol (turn left, right, chin
+    up and back, ~8 s at 30 fps, TrueDepth-like 640x480 colour registered to depth).
+
+    Writes the canonical capture folder OUT (as 'hifihead ingest' would), and separately TRUTH
+    (truth.json: per-frame head pose, intrinsics, blurred / eyes-closed / mouth-open flags;
+    the ground-truth mesh, albedo, 68 landmarks and face-region vertices for scoring).
+    """
+    from ..model import package
+    from ..synth import scene, simulator, trajectory
+
+    model = package.load(model_dir)
+    head = scene.head_from_subject(subject, model)
+    base = simulator.SimConfig()
+    cfg = dataclasses.replace(
+        base, landscape=landscape, seed=seed,
+        protocol=trajectory.Protocol(n_frames=frames, distance_m=distance, blinks=blinks, mouth_openings=mouth_openings),
+        color=dataclasses.replace(base.color, blur_fraction=blur_fraction))
+    simulator.write_capture(head, cfg, out, truth, r3d_path=r3d, workers=workers)
+    click.echo(f"wrote {out} and {truth}")
