@@ -21,4 +21,3 @@ rule all:
     input:
         MODEL_DIR,
         expand(rules.ingest.output.capture, capture=list(config["captures"])),
-        expand(rules.select_frames.output.views, capture=list(config["captures"])),
