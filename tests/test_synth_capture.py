@@ -112,3 +112,24 @@ def test_capture_ingests_back(head, tmp_path, run_cli):
     assert a.color_intrinsics(0).matrix == pytest.approx(b.color_intrinsics(0).matrix, abs=1e-3)
     assert np.array_equal(a.depth(3), b.depth(3))
     assert np.array_equal(a.color(3), b.color(3))
+
+
+def test_external_head_units_and_render():
+    """The real ffhq-uv head (decimetres, another topology, separate eyeballs) renders as a selfie."""
+    from conftest import shared
+    from hifihead.model.obj import detect_units, read_obj
+    from hifihead.synth.scene import head_from_obj
+
+    folder = shared("ffhq-uv-head-1")
+    mesh = folder / "mesh_head.obj"
+    assert detect_units(read_obj(mesh.read_bytes()).vertices, mesh) == "dm"
+    head = head_from_obj(mesh, [folder / "mesh_eye_ball_L.obj", folder / "mesh_eye_ball_R.obj"], None, None, None)
+    assert len(head.textures) == 3 and head.textures[0].shape == (1024, 1024, 3)
+    # outer eye corners of an adult are 8-11 cm apart: the nose tip is the most forward point,
+    # so check the head's width at the eyes instead: 12-18 cm
+    assert 0.12 < np.ptp(head.vertices[:20481, 0]) < 0.35
+    cfg = _exact_depth(simulator.SimConfig(protocol=trajectory.Protocol(n_frames=2, blinks=0, mouth_openings=0)))
+    f = simulator.render_frame(head, cfg, simulator._plan(head, cfg), 0)
+    centre = f["depth"][300:340, 220:260]
+    assert 0.38 < np.median(centre[centre > 0]) < 0.50
+    assert f["color"][300:340, 220:260].mean() > 60  # textured skin, not background or black

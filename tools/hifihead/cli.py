@@ -8,7 +8,7 @@ import click
 
 from . import __version__
 from .errors import InputError
-from .stages import ingest, model, synth
+from .stages import ingest, model, score, synth
 
 
 class _Group(click.Group):
@@ -36,6 +36,7 @@ def cli() -> None:
 cli.add_command(model.model)
 cli.add_command(ingest.ingest)
 cli.add_command(synth.synth)
+cli.add_command(score.score)
 
 
 def main() -> None:

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
+
+from ..errors import InputError
 
 _V = re.compile(rb"^v\s+(\S+)\s+(\S+)\s+(\S+)", re.M)
 _VT = re.compile(rb"^vt\s+(\S+)\s+(\S+)", re.M)
@@ -21,6 +24,21 @@ class ObjMesh:
     face_uv: np.ndarray      # (F, 4) int64
     face_material: np.ndarray  # (F,) int64 index into materials
     materials: list[str]
+
+
+# Head sizes used to detect the units of an external mesh: the largest bounding-box extent of
+# a head (with or without neck and shoulders) in metres.
+HEAD_EXTENT_M = (0.12, 0.8)
+UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
+
+
+def detect_units(vertices: np.ndarray, source: Path) -> str:
+    """Which of m/dm/cm/mm makes the mesh head-sized; InputError when none or several do."""
+    extent = float(np.ptp(vertices, axis=0).max())
+    fits = [u for u, s in UNITS.items() if HEAD_EXTENT_M[0] <= extent * s <= HEAD_EXTENT_M[1]]
+    if len(fits) != 1:
+        raise InputError(source, f"cannot tell the mesh's units from its size ({extent:g} units across); pass --units")
+    return fits[0]
 
 
 def read_positions(data: bytes) -> np.ndarray:

@@ -7,11 +7,18 @@ from pathlib import Path
 
 import click
 
+from ..errors import InputError
 
 
 @click.command("capture")
-@click.option("--subject", required=True, type=click.Path(path_type=Path),
+@click.option("--subject", type=click.Path(path_type=Path),
               help="A population subject folder (DATASET/subjects/NNNN) to render.")
+@click.option("--mesh", type=click.Path(path_type=Path),
+              help="Or an external textured head: OBJ with UVs whose MTL names the texture.")
+@click.option("--extra", type=click.Path(path_type=Path), multiple=True,
+              help="Further OBJ parts of the external head in the same units (e.g. eyeballs); repeatable.")
+@click.option("--units", type=click.Choice(["auto", "m", "dm", "cm", "mm"]), default="auto", show_default=True,
+              help="Units of the external mesh; auto tells them from its size.")
 @click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
               help="Model package: expressions for population heads, landmarks for external ones.")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Capture folder to write.")
@@ -26,7 +33,7 @@ import click
 @click.option("--mouth-openings", type=click.IntRange(0, 20), default=1, show_default=True, help="Brief jaw openings.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--workers", type=click.IntRange(1, 64), default=2, show_default=True, help="Processes rendering frames.")
-def capture(subject, model_dir, out, truth, r3d, frames, distance, landscape, blur_fraction,
+def capture(subject, mesh, extra, units, model_dir, out, truth, r3d, frames, distance, landscape, blur_fraction,
             blinks, mouth_openings, seed, workers) -> None:
     """Render a simulated selfie capture following the paper's protocol (turn left, right, chin
     up and back, ~8 s at 30 fps, TrueDepth-like 640x480 colour registered to depth).
@@ -38,8 +45,13 @@ def capture(subject, model_dir, out, truth, r3d, frames, distance, landscape, bl
     from ..model import package
     from ..synth import scene, simulator, trajectory
 
+    if (subject is None) == (mesh is None):
+        raise InputError(None, "give exactly one of --subject or --mesh")
     model = package.load(model_dir)
-    head = scene.head_from_subject(subject, model)
+    if subject is not None:
+        head = scene.head_from_subject(subject, model)
+    else:
+        head = scene.head_from_external(mesh, list(extra), None if units == "auto" else units, model)
     base = simulator.SimConfig()
     cfg = dataclasses.replace(
         base, landscape=landscape, seed=seed,

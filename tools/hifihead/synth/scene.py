@@ -14,7 +14,7 @@ import numpy as np
 
 from .. import artefacts
 from ..errors import InputError
-from ..model.obj import read_obj, triangulate
+from ..model.obj import UNITS, detect_units, read_obj, triangulate
 from ..model.package import MorphableModel
 from .sensor import srgb_decode
 
@@ -124,21 +124,6 @@ def _mtl_texture(obj_path: Path, data: bytes) -> Path | None:
     return None
 
 
-# Head sizes used to detect the units of an external mesh: the largest bounding-box extent of
-# a head (with or without neck and shoulders) in metres.
-_HEAD_EXTENT_M = (0.12, 0.8)
-_UNITS = {"m": 1.0, "dm": 0.1, "cm": 0.01, "mm": 0.001}
-
-
-def detect_units(vertices: np.ndarray, source: Path) -> str:
-    """Which of m/dm/cm/mm makes the mesh head-sized; InputError when none or several do."""
-    extent = float(np.ptp(vertices, axis=0).max())
-    fits = [u for u, s in _UNITS.items() if _HEAD_EXTENT_M[0] <= extent * s <= _HEAD_EXTENT_M[1]]
-    if len(fits) != 1:
-        raise InputError(source, f"cannot tell the mesh's units from its size ({extent:g} units across); pass --units")
-    return fits[0]
-
-
 def load_obj_part(path: Path, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """Vertices (N, 3) m, triangles (F, 3), corner UVs (F, 3, 2) and the linear texture of an OBJ."""
     try:
@@ -161,6 +146,18 @@ def load_obj_part(path: Path, scale: float) -> tuple[np.ndarray, np.ndarray, np.
     return obj.vertices * scale, tris, obj.uv[tri_uv].astype(np.float32), texture
 
 
+def head_from_external(head_obj: Path, extra_objs: list[Path], units: str | None, model: MorphableModel) -> SimHead:
+    """An external textured head with the 68 landmarks and the face region put on it by
+    registering the model's face onto it (``register.nicp.landmarks_on_external_head``)."""
+    from ..register.nicp import landmarks_on_external_head
+
+    if not head_obj.is_file():
+        raise InputError(head_obj, "file not found")
+    units = units or detect_units(read_obj(head_obj.read_bytes()).vertices, head_obj)
+    transfer = landmarks_on_external_head(head_obj, model, scale_to_m=UNITS[units])
+    return head_from_obj(head_obj, extra_objs, units, transfer.landmarks, transfer.face_vertices)
+
+
 def head_from_obj(head_obj: Path, extra_objs: list[Path], units: str | None,
                   landmarks68: np.ndarray | None, face_vertices: np.ndarray | None) -> SimHead:
     """An external textured head (OBJ + MTL texture, e.g. ``ffhq-uv-head-1``) plus extra parts
@@ -174,7 +171,7 @@ def head_from_obj(head_obj: Path, extra_objs: list[Path], units: str | None,
     if raw is None:
         raise InputError(head_obj, "file not found")
     units = units or detect_units(raw.vertices, head_obj)
-    scale = _UNITS[units]
+    scale = UNITS[units]
     verts, tris, uvs, texs, tex_index = [], [], [], [], []
     offset = 0
     for path in [head_obj, *extra_objs]:

@@ -1,0 +1,1 @@
+"""Accuracy scorers against simulated-capture ground truth: geometry (mm) and UV albedo."""
