@@ -34,7 +34,7 @@ def main() -> None:
         albedo = np.full((2048, 2048, 3), (0.55, 0.38, 0.3), np.float32)
         head = scene.head_from_model(model, model.mean, albedo, {}, (0.55, 0.38, 0.3), "population", "mean")
     cfg = dataclasses.replace(simulator.SimConfig(), protocol=trajectory.Protocol(n_frames=args.frames))
-    print(f"| workers | frames | seconds | ms/frame |\n|---|---|---|---|")
+    print("| workers | frames | seconds | ms/frame |\n|---|---|---|---|")
     for workers in (1, 2):
         with tempfile.TemporaryDirectory() as tmp:
             t = time.perf_counter()

@@ -10,9 +10,11 @@ import open3d as o3d
 import pytest
 from plyfile import PlyData
 
+from hifihead.color import srgb_encode
 from hifihead import artefacts, schemas
 from hifihead.register import nicp, rigid
-from hifihead.register.surface import Surface, submesh, vertex_normals
+from hifihead.geometry import vertex_normals
+from hifihead.register.surface import Surface, submesh
 from hifihead.score import geometry, regions, texture
 
 
@@ -304,7 +306,7 @@ def test_cli_texture_end_to_end(tmp_path, face, run_cli):
     truth, _ = _write_truth(tmp_path, face, albedo=gt)
     pred = tmp_path / "pred.png"                                  # 8-bit sRGB, half resolution, darker
     small = texture.fit_to(0.7 * gt, (64, 64))
-    artefacts.write_image(pred, (texture.linear_to_srgb(small) * 255 + 0.5).astype(np.uint8))
+    artefacts.write_image(pred, (srgb_encode(small) * 255 + 0.5).astype(np.uint8))
     mask = np.zeros((128, 128), np.uint8)
     mask[20:110, 16:100] = 255
     artefacts.write_image(tmp_path / "mask.png", mask)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import shutil
 
 import numpy as np
+
+from hifihead.color import luminance
 import pytest
 
 from hifihead import artefacts
@@ -122,7 +124,7 @@ def test_detail_is_not_in_the_basis(ict_model, subjects):
 
 def test_spectral_skin_spans_light_to_dark():
     mel = np.geomspace(0.006, 0.45, 12)
-    lum = spectral.luminance(spectral.skin_rgb(mel, 0.015))
+    lum = luminance(spectral.skin_rgb(mel, 0.015))
     assert (np.diff(lum) < 0).all()                        # more melanin, darker
     assert lum[0] > 0.45 and lum[-1] < 0.06
     rgb = spectral.skin_rgb(0.02, 0.015)
@@ -132,7 +134,7 @@ def test_spectral_skin_spans_light_to_dark():
 
 def test_population_tones_and_regions(space, subjects):
     a = skin.face_anatomy(space)
-    lum = [float(spectral.luminance(s.maps.albedo)[space.inside].mean()) for s in subjects]
+    lum = [float(luminance(s.maps.albedo)[space.inside].mean()) for s in subjects]
     assert max(lum) > 0.4 and min(lum) < 0.08 and max(lum) / min(lum) > 5
     lips, cheeks = a.lips > 0.8, (a.cheeks > 0.6) & (a.lips < 0.01)
     forehead = a.forehead > 0.8
@@ -142,7 +144,7 @@ def test_population_tones_and_regions(space, subjects):
         assert alb.dtype == np.float32 and alb.min() >= 0 and alb.max() <= 1
         redness = lambda w: float((alb[w, 0] / alb[w].sum(-1)).mean())      # noqa: E731
         assert redness(lips) > redness(cheeks) + 0.01, s.index
-        L = spectral.luminance(alb)
+        L = luminance(alb)
         assert L[brows].mean() < 0.95 * L[forehead].mean(), s.index
         # tile 1 (back of head) gets the face map's seam colour
         edge = space.inside & (space.border_mm < 2)

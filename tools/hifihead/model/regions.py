@@ -51,7 +51,7 @@ def derive(mean: np.ndarray, triangles: np.ndarray, sets: dict[str, list[int]]) 
         "face_A": "ICT 'narrow face area' (vertices 0-6705): the region the RGB-D fit constrains",
         "back_head_B": "ICT 'head and neck' part (vertices 9409-11247): back of head and neck",
         "intermediate_C": "ICT full face area minus the narrow face (ears, temples, forehead top, "
-                          f"under the jaw), plus the overlap D",
+                          "under the jaw), plus the overlap D",
         "overlap_D": f"narrow-face vertices within {OVERLAP_RINGS} edge rings of the rest of the full face area",
     }
     weights = {k: v.astype(np.float32) for k, v in weights.items()}

@@ -26,7 +26,8 @@ from scipy import sparse
 from scipy.sparse.linalg import splu
 
 from . import rigid
-from .surface import Surface, submesh, triangle_normals, vertex_normals
+from ..geometry import triangle_normals, vertex_normals
+from .surface import Surface, submesh
 
 # (alpha, beta) pairs: stiff to flexible, landmarks fading out (after menpo3d's defaults)
 DEFAULT_SCHEDULE = ((50.0, 5.0), (20.0, 2.0), (5.0, 0.5), (2.0, 0.0), (0.8, 0.0), (0.5, 0.0), (0.35, 0.0), (0.2, 0.0))

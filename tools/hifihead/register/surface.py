@@ -11,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..geometry import triangle_normals
 import open3d as o3d
 
 
@@ -80,26 +82,6 @@ def boundary_vertex_mask(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
     mask = np.zeros(n_vertices, bool)
     mask[ends.ravel()] = True
     return mask
-
-
-def triangle_normals(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Unit normals (F, 3) by winding order and areas (F,) of the triangles."""
-    v = np.asarray(vertices, np.float64)
-    t = np.asarray(triangles, np.int64)
-    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    norm = np.linalg.norm(n, axis=1)
-    return n / np.maximum(norm, 1e-30)[:, None], 0.5 * norm
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (N, 3); isolated vertices get (0, 0, 0)."""
-    v = np.asarray(vertices, np.float64)
-    t = np.asarray(triangles, np.int64)
-    n = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])   # length = 2 * area
-    acc = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(acc, t[:, k], n)
-    return acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-30)
 
 
 def submesh(triangles: np.ndarray, keep_vertices: np.ndarray, n_vertices: int) -> tuple[np.ndarray, np.ndarray]:

@@ -32,7 +32,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..register import rigid
-from ..register.surface import Surface, sample_surface, submesh, vertex_normals
+from ..geometry import vertex_normals
+from ..register.surface import Surface, sample_surface, submesh
 from . import regions
 
 PRED_SAMPLES_PER_M2 = 1e6        # one predicted-surface sample per mm^2

@@ -27,6 +27,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..color import srgb_decode, srgb_encode
+
 SSIM_SIGMA = 1.5
 SSIM_KSIZE = 11
 
@@ -35,18 +37,6 @@ _RGB_TO_XYZ = np.array([[0.4124564, 0.3575761, 0.1804375],
                         [0.2126729, 0.7151522, 0.0721750],
                         [0.0193339, 0.1191920, 0.9503041]])
 _WHITE_D65 = _RGB_TO_XYZ.sum(axis=1)
-
-
-def srgb_to_linear(x: np.ndarray) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] (any shape) -> linear."""
-    x = np.asarray(x, np.float64)
-    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: np.ndarray) -> np.ndarray:
-    """Linear values -> sRGB encoding, clipped to [0, 1]."""
-    x = np.clip(np.asarray(x, np.float64), 0.0, 1.0)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
 
 
 def linear_rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
@@ -124,7 +114,7 @@ def ssim(a: np.ndarray, b: np.ndarray, mask: np.ndarray, data_range: float = 1.0
 
 def _metrics(pred: np.ndarray, gt_srgb: np.ndarray, gt_lab: np.ndarray, mask: np.ndarray) -> tuple[dict, np.ndarray]:
     """Metrics of a linear map (H, W, 3) against the GT given as sRGB (H, W, 3) and masked Lab (M, 3)."""
-    ps = linear_to_srgb(pred)
+    ps = srgb_encode(pred)
     lab_p = linear_rgb_to_lab(pred[mask])
     de = ciede2000(lab_p, gt_lab)
     value = psnr(ps, gt_srgb, mask)
@@ -153,7 +143,7 @@ def score(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray, normalise: str = "
     pred = np.asarray(pred, np.float64)
     gt = np.asarray(gt, np.float64)
     gains = gain_match(pred, gt, mask) if normalise == "gain" else np.ones(3)
-    gt_srgb, gt_lab = linear_to_srgb(gt), linear_rgb_to_lab(gt[mask])
+    gt_srgb, gt_lab = srgb_encode(gt), linear_rgb_to_lab(gt[mask])
     normalised, de_map = _metrics(pred * gains, gt_srgb, gt_lab, mask)
     raw, _ = _metrics(pred, gt_srgb, gt_lab, mask)
     report = {
@@ -206,7 +196,7 @@ def load_map(path) -> tuple[np.ndarray, np.ndarray | None]:
     rgb = img[..., :3] if img.shape[2] >= 3 else np.repeat(img[..., :1], 3, axis=2)
     if not np.isfinite(rgb).any():
         raise InputError(path, "no finite pixel values")
-    return (rgb if linear else srgb_to_linear(rgb).astype(np.float32)), alpha
+    return (rgb if linear else srgb_decode(rgb).astype(np.float32)), alpha
 
 
 def load_mask(path) -> np.ndarray:

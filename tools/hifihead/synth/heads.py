@@ -25,6 +25,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from ..geometry import vertex_normals
 from scipy import linalg, sparse
 from scipy.spatial import cKDTree
 
@@ -67,17 +69,6 @@ class HeadShape:
     fields: dict[str, np.ndarray]
     bumps: dict[str, list[dict]]
     stats: dict
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (N, 3)."""
-    v = np.asarray(vertices, np.float64)
-    t = np.asarray(triangles)
-    fn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, t[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 def part_vertices(model: MorphableModel, names: tuple[str, ...] | list[str]) -> np.ndarray:

@@ -37,7 +37,7 @@ from ..model import package
 from ..model.package import MorphableModel
 from . import heads, parts, skin
 from .face_uv import FaceUV, build_face_uv
-from .spectral import srgb_encode
+from ..color import srgb_encode
 
 DATASET_FORMAT = "hifihead.head-dataset/1"
 PARAMS_FORMAT = "hifihead.head-params/1"

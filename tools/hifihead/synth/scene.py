@@ -16,7 +16,7 @@ from .. import artefacts
 from ..errors import InputError
 from ..model.obj import UNITS, detect_units, read_obj, triangulate
 from ..model.package import MorphableModel
-from .sensor import srgb_decode
+from ..color import srgb_decode
 
 # ICT parts a game engine draws as transparent overlays or alpha-tested strips (the lashes):
 # drawn opaque they would put dark shells around the eyes, so they are left out.

@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..color import srgb_encode
+
 
 @dataclass(frozen=True)
 class ColorSensor:
@@ -33,18 +35,6 @@ class DepthSensor:
     silhouette_jump_m: float = 0.03  # depth discontinuity that counts as a silhouette
     flying_fraction: float = 0.3   # share of silhouette pixels that get in-between depths
     max_range_m: float = 1.2       # beyond this the sensor returns nothing
-
-
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] -> sRGB-encoded [0, 1]."""
-    x = np.clip(linear, 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
-
-
-def srgb_decode(encoded: np.ndarray) -> np.ndarray:
-    """sRGB-encoded [0, 1] -> linear [0, 1]."""
-    x = np.clip(encoded, 0, 1)
-    return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4))
 
 
 def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarray:

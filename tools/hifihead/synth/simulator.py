@@ -23,7 +23,8 @@ from .. import artefacts
 from ..capture.camera import Intrinsics, rotate_image, rotation_matrix
 from ..capture.folder import CaptureWriter
 from ..progress import progress
-from ..render.raycast import camera_rays, interpolate, pixel_rays, raycast, vertex_normals
+from ..geometry import vertex_normals
+from ..render.raycast import camera_rays, interpolate, pixel_rays, raycast
 from . import sensor as sensors
 from . import trajectory
 from .scene import SimHead

@@ -24,7 +24,8 @@ import numpy as np
 
 from . import anatomy, hair, relief
 from .face_uv import FaceUV
-from .spectral import luminance, skin_lut, skin_rgb
+from ..color import luminance
+from .spectral import skin_lut, skin_rgb
 
 # full-beard follicle density that counts as "dense" for the beard shadow
 _FULL_STUBBLE = 0.7

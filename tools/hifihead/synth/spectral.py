@@ -115,12 +115,3 @@ def skin_lut(eumelanin_fraction: float, oxygenation: float, n: int = 96,
     return SkinLUT(table, tuple(melanin_range), tuple(haemoglobin_range))
 
 
-def luminance(rgb: np.ndarray) -> np.ndarray:
-    """Relative luminance (...,) of linear sRGB."""
-    return np.asarray(rgb)[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
-
-
-def srgb_encode(linear: np.ndarray) -> np.ndarray:
-    """Linear [0, 1] -> sRGB-encoded [0, 1] (float32)."""
-    x = np.clip(np.asarray(linear, np.float32), 0, 1)
-    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(np.float32)
