@@ -14,6 +14,7 @@ include: "rules/common.smk"
 include: "rules/model.smk"
 include: "rules/synth.smk"
 include: "rules/ingest.smk"
+include: "rules/select_frames.smk"
 
 
 rule all:
@@ -21,3 +22,4 @@ rule all:
     input:
         MODEL_DIR,
         expand(rules.ingest.output.capture, capture=list(config["captures"])),
+        expand(rules.select_frames.output.views, capture=list(config["captures"])),

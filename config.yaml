@@ -63,6 +63,7 @@ select_frames:
     blur_sigma_px: 1.0             # LoG on the face crop resampled to blur_crop_px wide
     blur_crop_px: 192
     blur_relative_min: 0.6         # video: sharpness below this times the group median = blurred
+    sharpness_tolerance: 0.1       # within 10 % of the sharpest: the one nearest the centre wins
     ransac_iterations: 200
     ransac_sample: 4
     ransac_threshold_m: 0.006
@@ -71,6 +72,7 @@ select_frames:
     max_inlier_drop: 0.08          # video: non-rigid also when this far below the group's median
     jaw_relative_max: 1.03         # video: mouth open when chin-to-nose-bridge (3D) > this x group median
     min_landmarks_3d: 15
+    refined_window_margin_deg: 2.5 # video: pose via the front frame this far inside the window
     visibility_min_cos: 0.3
     icp: true                      # refine relative poses by ICP on the face's depth
     icp_max_distance_m: 0.004

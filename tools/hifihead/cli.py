@@ -1,18 +1,41 @@
-"""The ``hifihead`` command: one click group, one subcommand per pipeline stage."""
+"""The ``hifihead`` command: one click group, one subcommand per pipeline stage.
+
+Stage modules are imported only when their command runs (or its help is shown), so a
+command does not pay for the libraries of every other stage.
+"""
 
 from __future__ import annotations
 
+import importlib
 import sys
 
 import click
 
 from . import __version__
 from .errors import InputError
-from .stages import ingest, model, score, synth
+
+# command name -> (module under hifihead.stages, attribute), in pipeline order
+STAGES = {
+    "model": ("model", "model"),
+    "synth": ("synth", "synth"),
+    "ingest": ("ingest", "ingest"),
+    "select-frames": ("select_frames", "select_frames"),
+    "score": ("score", "score"),
+}
 
 
 class _Group(click.Group):
-    """Turns InputError into one line on stderr and exit status 2; anything else is a bug."""
+    """Lazy subcommands; InputError becomes one line on stderr and exit status 2 (anything
+    else is a bug and keeps its traceback)."""
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(STAGES)
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name not in STAGES:
+            return None
+        module, attr = STAGES[name]
+        return getattr(importlib.import_module(f".stages.{module}", __package__), attr)
 
     def invoke(self, ctx: click.Context):
         try:
@@ -31,12 +54,6 @@ def cli() -> None:
     -> complete-head -> rig. Each stage reads and writes files (PLY in metres, EXR, PNG, JSON)
     and runs on its own; the Snakefile chains them.
     """
-
-
-cli.add_command(model.model)
-cli.add_command(ingest.ingest)
-cli.add_command(synth.synth)
-cli.add_command(score.score)
 
 
 def main() -> None:

@@ -1,0 +1,281 @@
+"""The select-frames stage end to end: landmarks -> screening -> depth -> selection -> output.
+
+See ``stages/select_frames.py`` for the output folder layout.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..capture.camera import rotate_image
+from ..capture.folder import Capture
+from ..errors import InputError
+from ..model import package
+from ..progress import progress
+from ..synth.trajectory import angles_from_rotation
+from . import landmarks as L
+from . import report
+from .depth import lift, preprocess, register_to_color
+from .screening import FrameInfo, rough_poses, screen
+from ..geometry import vertex_normals
+from .selection import View, refine, rigidity, sharpness
+from .settings import Settings
+
+
+@dataclass
+class Outcome:
+    out: Path
+    views: dict
+    report: dict
+
+
+# --- landmark detection (in worker processes) ---------------------------------------------------
+
+_W: dict = {}
+
+
+def _worker_init(root: str, rotation: int, detector: str, tracking: bool, landmarks_file: str | None,
+                 selection) -> None:
+    _W.update(cap=Capture(root), rotation=rotation, selection=selection,
+              det=L.make_detector(detector, tracking, Path(landmarks_file) if landmarks_file else None))
+
+
+def _detect_chunk(indices: list[int]) -> list[tuple[int, np.ndarray | None, float, tuple[int, int]]]:
+    cap, rot, det = _W["cap"], _W["rotation"], _W["det"]
+    out = []
+    for i in indices:
+        img = rotate_image(cap.color(i), rot)
+        lm = det.detect(img, i)
+        sharp = float("nan")
+        if lm is not None:
+            sharp = sharpness(img, lm.bbox(), _W["selection"])
+        out.append((i, None if lm is None else lm.points, sharp, img.shape[:2]))
+    return out
+
+
+def detect_all(cap: Capture, settings: Settings, landmarks_file: Path | None, video: bool,
+               workers: int) -> tuple[list, str, dict]:
+    """Landmarks (upright pixels or None) and sharpness for every frame; the scheme name and
+    detector info. Video frames are split into contiguous chunks, one per worker, so that a
+    tracking detector sees them in order."""
+    kind = "file" if landmarks_file is not None else settings.detector
+    tracking = settings.tracking and video
+    n = len(cap)
+    workers = max(1, min(workers, n // 8 or 1))
+    args = (str(cap.root), cap.rotation_to_upright, kind, tracking,
+            str(landmarks_file) if landmarks_file else None, settings.selection)
+    if kind == "file":
+        scheme = L.FileLandmarks(landmarks_file).scheme
+        info = {"name": "file", "path": str(landmarks_file), "scheme": scheme}
+    else:
+        scheme = L.MEDIAPIPE
+        info = {"name": "mediapipe-facemesh", "refine_landmarks": True, "tracking": tracking,
+                "version": _mediapipe_version()}
+    info["workers"] = workers
+    # MediaPipe always runs in worker processes: the parent never starts its threads, so
+    # forking workers (fast: nothing to re-import) stays safe however often the stage runs
+    if kind == "file":
+        _worker_init(*args)
+        try:
+            res = []
+            for i in progress(range(n), desc="landmarks", total=n):
+                res.extend(_detect_chunk([i]))
+        finally:
+            _W["det"].close()
+            _W.clear()
+        return res, scheme, info
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+    bounds = np.linspace(0, n, workers + 1).round().astype(int)
+    chunks = [list(range(bounds[k], bounds[k + 1])) for k in range(workers)]
+    if not video:  # stills: interleave so that work is even
+        chunks = [list(range(k, n, workers)) for k in range(workers)]
+    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context(method), initializer=_worker_init,
+                             initargs=args) as pool:
+        res = [r for chunk in pool.map(_detect_chunk, chunks) for r in chunk]
+    return sorted(res, key=lambda r: r[0]), scheme, info
+
+
+def _mediapipe_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("mediapipe")
+    except Exception:  # noqa: BLE001 - informational only
+        return "unknown"
+
+
+# --- the stage ------------------------------------------------------------------------------------
+
+def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None = None,
+        landmarks_file: Path | None = None, workers: int | None = None) -> Outcome:
+    """Run frame selection on a capture folder and write the views folder ``out`` atomically.
+    Raises InputError (nothing written) when no face or no usable front frame exists."""
+    settings = settings or Settings()
+    timings: dict[str, float] = {}
+    t_start = time.perf_counter()
+    cap = Capture(capture_dir)
+    model = package.load(model_dir)
+    video = cap.manifest["mode"] == "video"
+    rot = cap.rotation_to_upright
+    n = len(cap)
+
+    # 1. landmarks
+    t = time.perf_counter()
+    det, scheme_name, det_info = detect_all(cap, settings, landmarks_file, video,
+                                            workers if workers is not None else settings.workers)
+    scheme = L.scheme_for(scheme_name, model)
+    timings["landmarks"] = time.perf_counter() - t
+
+    # 2. screening
+    t = time.perf_counter()
+    color_K = {i: cap.color_intrinsics(i).rotated(rot) for i in range(n)}
+    frames = []
+    for i, pts, sharp, shape in det:
+        f = FrameInfo(i, None if pts is None else L.Landmarks(scheme_name, pts), sharpness=sharp)
+        if (shape[1], shape[0]) != (color_K[i].width, color_K[i].height):
+            raise InputError(cap.root / cap.frames[i].color, f"image is {shape[1]}x{shape[0]}, intrinsics say "
+                                                            f"{color_K[i].width}x{color_K[i].height}")
+        frames.append(f)
+    rough_poses(frames, scheme, color_K)
+    screen(frames, settings, video)
+    timings["screening"] = time.perf_counter() - t
+    n_faces = sum(f.landmarks is not None for f in frames)
+    if n_faces == 0:
+        raise InputError(cap.root, f"no face found: the landmark detector ({det_info['name']}) found no face "
+                                   f"in any of the {n} frames; no views written")
+
+    # 3. depth for the kept frames
+    t = time.perf_counter()
+    views: dict[int, View] = {}
+    registration = cap.manifest["depth"]["registration"]
+    d2c = registration.get("depth_to_color")
+    for f in progress([f for f in frames if f.kept], desc="depth"):
+        raw = cap.depth(f.index)
+        d, dK = register_to_color(raw, cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index), rot,
+                                  None if d2c is None else np.asarray(d2c).reshape(4, 4))
+        d = preprocess(d, settings.depth)
+        views[f.index] = View(f, color_K[f.index], d, dK, lift(f.landmarks.points, d, dK, color_K[f.index]))
+    timings["depth"] = time.perf_counter() - t
+
+    # 4. selection
+    t = time.perf_counter()
+    chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces)
+    timings["selection"] = time.perf_counter() - t
+
+    # 5. output
+    t = time.perf_counter()
+    timings["total_before_output"] = time.perf_counter() - t_start
+    views_json, report_json = report.write(out, cap, model_dir, model, scheme, settings, frames, chosen, groups,
+                                           det_info, timings, t_start)
+    return Outcome(out, views_json, report_json)
+
+
+def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, model, settings: Settings,
+            video: bool, cap: Capture, n_faces: int) -> tuple[dict[str, View], dict[str, dict]]:
+    s = settings.selection
+    normals = vertex_normals(model.mean, model.triangles)[np.maximum(scheme.vertex, 0)]
+    groups: dict[str, dict] = {}
+    cands_of = {g.name: [views[f.index] for f in frames if f.group == g.name and f.kept] for g in settings.groups}
+    all_jaw = [_jaw(v, scheme) for c in cands_of.values() for v in c]
+    all_jaw = [j for j in all_jaw if np.isfinite(j)]
+    for g in settings.groups:
+        cands = cands_of[g.name]
+        groups[g.name] = {"candidates": len(cands), "in_window": sum(f.group == g.name for f in frames)}
+        if video and len(cands) >= 5:
+            # motion blur: relative to the group's own frames
+            med = float(np.median([v.frame.sharpness for v in cands]))
+            for v in cands:
+                if v.frame.sharpness < s.blur_relative_min * med:
+                    v.frame.reasons.append("blurred")
+        if video:
+            # an open jaw lowers the chin: its 3D distance to the nose bridge grows
+            jaw = {v.frame.index: _jaw(v, scheme) for v in cands}
+            ok = [j for j in jaw.values() if np.isfinite(j)]
+            ref = np.median(ok) if len(ok) >= 5 else np.median(all_jaw) if len(all_jaw) >= 5 else np.nan
+            for v in cands:
+                if np.isfinite(jaw[v.frame.index]):
+                    v.frame.extra["chin_to_bridge_mm"] = round(jaw[v.frame.index] * 1e3, 2)
+                if np.isfinite(ref) and jaw[v.frame.index] > s.jaw_relative_max * ref and "mouth_open" not in v.frame.reasons:
+                    v.frame.reasons.append("mouth_open")
+        for v in cands:
+            lifted = int((scheme.rigid & np.isfinite(v.points3d).all(axis=1)).sum())
+            v.frame.extra["rigid_landmarks_3d"] = lifted
+            if lifted < s.min_landmarks_3d:
+                v.frame.reasons.append("no_depth")
+    chosen: dict[str, View] = {}
+    front_cands = sorted((v for v in cands_of["front"] if not v.frame.reasons), key=lambda v: -v.frame.sharpness)
+    if not front_cands:
+        raise InputError(cap.root, "no usable front frame: " + report.failure_summary(
+            frames, n_faces, groups["front"]["in_window"]) + "; no views written")
+    front_group = settings.group("front")
+    front = _sharpest(front_cands, lambda v: front_group.distance(v.frame.pose.yaw, v.frame.pose.pitch),
+                      s.sharpness_tolerance)
+    chosen["front"] = front
+    front.frame.extra["selected"] = True
+    for g in settings.groups:
+        if g.name == "front":
+            continue
+        cands = sorted((v for v in cands_of[g.name] if not v.frame.reasons), key=lambda v: -v.frame.sharpness)
+        fits = []
+        for v in cands:
+            fit, used = rigidity(front, v, scheme, normals, s)
+            v.fit, v.used = fit, used
+            if fit is None:
+                v.frame.reasons.append("too_few_common_landmarks")
+                v.frame.extra["rigidity"] = {"used": int(used.sum())}
+                continue
+            # the view's pose via the front: rough front pose + the (accurate) rigid motion
+            yaw, pitch, roll = angles_from_rotation(fit.R @ front.frame.pose.R)
+            v.frame.extra["rigidity"] = {"used": int(used.sum()), "inliers": fit.n_inliers,
+                                         "fraction": round(fit.inlier_fraction, 4), "rms_mm": round(fit.rms_m * 1e3, 3),
+                                         "yaw_deg": round(yaw, 2), "pitch_deg": round(pitch, 2)}
+            margin = s.refined_window_margin_deg if video else 0.0
+            if not g.contains(yaw, pitch, margin):
+                v.frame.reasons.append("outside_window")
+                continue
+            fits.append(fit.inlier_fraction)
+        # an expression change shows as a dip in the share of inliers among frames of similar pose
+        floor = s.min_inlier_fraction
+        if video and len(fits) >= 5:
+            floor = max(floor, float(np.median(fits)) - s.max_inlier_drop)
+        survivors = []
+        for v in cands:
+            if v.fit is None or v.frame.reasons:
+                continue
+            if v.fit.n_inliers < s.min_inliers or v.fit.inlier_fraction < floor:
+                v.frame.reasons.append("non_rigid")
+            else:
+                survivors.append(v)
+        best = _sharpest(survivors, lambda v: g.distance(v.frame.extra["rigidity"]["yaw_deg"],
+                                                         v.frame.extra["rigidity"]["pitch_deg"]), s.sharpness_tolerance)
+        if best is None:
+            groups[g.name]["missing"] = ("no frame in its pose window" if groups[g.name]["in_window"] == 0 else
+                                         "no candidate passed screening, blur and rigidity checks")
+            continue
+        best.frame.extra["selected"] = True
+        if s.icp:
+            best.icp["report"] = refine(front, best, scheme, s)
+        chosen[g.name] = best
+    return chosen, groups
+
+
+def _sharpest(cands: list[View], centre_distance, tolerance: float) -> View | None:
+    """The sharpest candidate; among those within ``tolerance`` (relative) of the sharpest,
+    the one nearest the group's centre pose (blur scores that close are the same sharpness)."""
+    if not cands:
+        return None
+    top = max(v.frame.sharpness for v in cands)
+    close = [v for v in cands if v.frame.sharpness >= (1 - tolerance) * top]
+    return min(close, key=centre_distance)
+
+
+def _jaw(v: View, scheme: L.Scheme) -> float:
+    """3D distance (m) from the chin to the nose bridge, NaN without depth at either."""
+    if scheme.chin < 0 or scheme.bridge < 0:
+        return float("nan")
+    return float(np.linalg.norm(v.points3d[scheme.chin] - v.points3d[scheme.bridge]))
