@@ -20,7 +20,9 @@ STAGES = {
     "synth": ("synth", "synth"),
     "ingest": ("ingest", "ingest"),
     "select-frames": ("select_frames", "select_frames"),
+    "fit-init": ("fit_init", "fit_init"),
     "score": ("score", "score"),
+    "build-3dmm": ("build_3dmm", "build_3dmm"),
 }
 
 

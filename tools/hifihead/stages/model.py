@@ -41,3 +41,39 @@ def fetch_ict(download_dir: Path) -> None:
     DOWNLOAD_DIR; downloads GitHub's archive of the tested revision when none is there.
     """
     click.echo(ict.locate_source(Path.cwd(), download_dir))
+
+
+@model.command("build-albedo")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Albedo package folder to write, e.g. models/albedo.")
+@click.option("--resolution", type=int, default=512, show_default=True, help="Map size of the model (UV tile 0).")
+@click.option("--components", type=int, default=None, help="Modes to keep [default: maps - 1, e.g. 199 from 200].")
+@click.option("--float32", "full", is_flag=True, help="Store the basis as float32 (default float16, half the size).")
+def build_albedo(dataset: Path, out: Path, resolution: int, components: int | None, full: bool) -> None:
+    """Build the global PCA albedo model from the head dataset DATASET into OUT.
+
+    DATASET: a folder in the head-dataset format (dataset.json, schema
+    data_schema/head-dataset.v1.schema.json, with subjects/NNNN/albedo.exr linear-RGB maps of
+    UV tile 0), e.g. the synthetic population of 'hifihead synth population'.
+
+    OUT gets albedo.json (schema data_schema/albedo-model.v1.schema.json), mean.exr and
+    basis.npy (K, R, R, 3), each mode scaled to one standard deviation.
+    """
+    from .. import artefacts
+    from ..albedo import model as albedo
+    from ..errors import InputError
+    from ..progress import progress
+
+    if resolution < 8:
+        raise click.BadParameter("must be at least 8", param_hint="--resolution")
+    paths = albedo.dataset_maps(dataset)
+    if len(paths) < 2:
+        raise InputError(dataset, f"PCA needs at least two albedo maps, the dataset has {len(paths)}")
+    doc = artefacts.read_json(dataset / "dataset.json")
+    mean, basis, var = albedo.build(paths, resolution, components,
+                                    iterate=lambda ps: progress(ps, "albedo maps", len(ps)))
+    source = {"dataset": str(dataset), "n_maps": len(paths), "dataset_resolution": int(doc.get("resolution", 0)),
+              "model": doc.get("model")}
+    path = albedo.save(out, mean, basis, var, source, half=not full)
+    click.echo(f"wrote {path}: {len(basis)} components at {resolution} px "
+               f"({100 * float(var[:min(10, len(var))].sum() / max(var.sum(), 1e-30)):.1f}% variance in the first 10)")
