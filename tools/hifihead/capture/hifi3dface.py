@@ -23,6 +23,7 @@ import numpy as np
 
 from .. import artefacts
 from ..errors import InputError
+from ..progress import progress
 from .camera import Intrinsics
 from .folder import MANIFEST, CaptureWriter
 
@@ -106,7 +107,7 @@ def convert(paths: list[Path], out: Path, rotation_to_upright: int | None) -> Pa
     source = {"kind": NAME, "path": str(folder), "camera": "unknown"}
     with CaptureWriter(out, source=source, mode="video") as w:
         K = None
-        for i, (cpath, dpath) in enumerate(zip(colors, depths)):
+        for i, (cpath, dpath) in progress(enumerate(zip(colors, depths)), desc="ingesting frames", total=len(colors)):
             jpeg, depth = _read_pair(cpath, dpath)
             frame_K = intrinsics_for(depth.shape, dpath)
             if K is None:

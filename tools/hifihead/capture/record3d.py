@@ -31,6 +31,7 @@ import numpy as np
 
 from .. import artefacts
 from ..errors import InputError
+from ..progress import progress
 from .camera import Intrinsics
 from .folder import MANIFEST, CaptureWriter
 
@@ -86,7 +87,7 @@ def convert(paths: list[Path], out: Path, rotation_to_upright: int | None) -> Pa
         source = {"kind": NAME, "path": str(path), "camera": camera}
         with CaptureWriter(out, source=source, mode="video") as w:
             w.set_cameras(color_K, color_K.scaled(*depth_size), rotation_to_upright=rotation)
-            for n, t in zip(indices, times):
+            for n, t in progress(zip(indices, times), desc="ingesting frames", total=len(indices)):
                 color, depth, conf = _read_frame(zf, path, n, depth_size, n in has_conf)
                 w.add_frame(color, depth, t, source=f"{path}:rgbd/{n}.jpg", confidence=conf)
             w.finish()

@@ -21,6 +21,7 @@ import numpy as np
 
 from .. import artefacts
 from ..errors import InputError
+from ..progress import progress
 from .camera import Intrinsics
 from .folder import MANIFEST, CaptureWriter
 
@@ -58,7 +59,7 @@ def convert(paths: list[Path], out: Path, rotation_to_upright: int | None) -> Pa
     video = "fps" in spec or "timestamps" in spec
     source = {"kind": NAME, "path": str(folder), "camera": spec.get("camera", "unknown")}
     with CaptureWriter(out, source=source, mode="video" if video else "stills") as w:
-        for i, (cpath, dpath) in enumerate(pairs):
+        for i, (cpath, dpath) in progress(enumerate(pairs), desc="ingesting frames", total=len(pairs)):
             depth = read_depth(dpath, spec["depth_scale_m"])
             if i == 0:
                 depth_K = _depth_intrinsics(spec, color_K, depth.shape)
