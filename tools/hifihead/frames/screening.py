@@ -99,6 +99,7 @@ def screen(frames: list[FrameInfo], settings: Settings, video: bool) -> None:
         for f in frames:
             if not f.reasons:
                 _assign(f, f.pose.yaw, f.pose.pitch, settings, s.window_margin_deg)
+        _fill_empty_groups(frames, settings, s.window_margin_deg)
     else:
         _assign_stills([f for f in frames if not f.reasons], settings)
     for g in settings.groups:
@@ -135,6 +136,21 @@ def _assign(f: FrameInfo, yaw: float, pitch: float, settings: Settings, margin: 
         f.reasons.append("no_group")
         return
     f.group = min(inside, key=lambda g: g.distance(yaw, pitch)).name
+
+
+def _fill_empty_groups(frames: list[FrameInfo], settings: Settings, margin: float) -> None:
+    """A group that got no frame takes candidates from its window widened step by step (to
+    the window itself, then ``margin`` beyond it). The rough PnP pose reads large angles short
+    on faces unlike the model's mean (about 0.6 of a 20 degree chin-up on the ffhq-uv head),
+    and selection re-checks every pick with the accurate pose through the front frame."""
+    for widened in (0.0, -margin):
+        for g in settings.groups:
+            if any(f.group == g.name for f in frames if not f.reasons):
+                continue
+            for f in frames:
+                if f.reasons == ["no_group"] and g.contains(f.pose.yaw, f.pose.pitch, widened):
+                    f.reasons.clear()
+                    f.group = g.name
 
 
 def _assign_stills(stills: list[FrameInfo], settings: Settings) -> None:
