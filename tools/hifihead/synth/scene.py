@@ -43,6 +43,7 @@ class SimHead:
     expressions: np.ndarray | None = None      # (E, N, 3) offsets
     expression_names: list[str] = field(default_factory=list)
     albedo_path: Path | None = None
+    eye_triangles: np.ndarray | None = None    # (F,) bool: the eyeballs, to tell closed eyes
 
     def shape(self, weights: dict[str, float]) -> np.ndarray:
         """Vertices (N, 3) with expression weights applied (names without the _L/_R suffix
@@ -92,7 +93,8 @@ def head_from_model(model: MorphableModel, vertices: np.ndarray, albedo: np.ndar
         vertex_colors=colors, landmarks68=np.asarray(vertices)[model.vertex_sets["landmarks68"]],
         face_vertices=np.array(model.vertex_sets["face_narrow"]), kind=kind, source=source,
         topology=model.manifest.get("name", "model"), expressions=np.asarray(model.expressions),
-        expression_names=list(model.expression_names), albedo_path=albedo_path)
+        expression_names=list(model.expression_names), albedo_path=albedo_path,
+        eye_triangles=np.isin(part, ("eyeball_left", "eyeball_right")))
 
 
 def head_from_subject(subject_dir: str | Path, model: MorphableModel) -> SimHead:

@@ -217,13 +217,30 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
     depth = sensors.degrade_depth(depth, cos.reshape(K.height, K.width), cfg.depth, rng)
 
     yaw, pitch, roll = trajectory.angles_from_rotation(T[:3, :3])
+    eyes_closed = weights.get("eyeBlink", 0.0) > 0.5 and _eyes_covered(head, T, K, tri[on_head], plan)
     return {
         "index": i, "timestamp": float(a["timestamp"][i]), "color": color, "depth": depth,
         "model_to_camera": T, "yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll,
         "distance_m": float(a["distance"][i]), "blurred": bool(plan.blurred[i]),
-        "eyes_closed": weights.get("eyeBlink", 0.0) > 0.5, "mouth_open": weights.get("jawOpen", 0.0) > 0.25,
+        "eyes_closed": eyes_closed, "mouth_open": weights.get("jawOpen", 0.0) > 0.25,
         "expression": {k: round(v, 4) for k, v in weights.items() if v > 0},
     }
+
+
+def _eyes_covered(head: SimHead, T: np.ndarray, K: Intrinsics, seen: np.ndarray, plan: _Plan,
+                  visible_max: float = 0.25) -> bool:
+    """Whether the lids hide the eyes: at most ``visible_max`` of the eyeball pixels that the
+    same pose shows with open eyes are visible. ICT's blink shape is identity-independent,
+    so on some identities a full blink leaves the iris showing; the ground truth says what
+    the image shows, not what the blendshape weight intended."""
+    if head.eye_triangles is None:
+        return True
+    closed = int(head.eye_triangles[seen].sum())
+    v_open = head.vertices @ T[:3, :3].T + T[:3, 3]
+    frags = raycast(v_open, head.triangles, K, plan.camera_rays)
+    _, tri_open, _ = frags.hits()
+    opened = int(head.eye_triangles[tri_open].sum())
+    return opened == 0 or closed <= visible_max * opened
 
 
 _WORKER: tuple | None = None
