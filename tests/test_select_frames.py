@@ -23,12 +23,6 @@ from conftest import shared
 GROUPS = {g.name: g for g in Settings().groups}
 
 
-# Population heads (synth.population) render blinks with the iris still visible (the lids do
-# not cover the eyeballs), so their eyes_closed frames cannot be told from the images; the
-# per-frame blink check is strict only for the face-like heads, whose lids do close.
-BLINKS_VISIBLE: dict[str, bool] = {}
-
-
 @pytest.fixture(scope="module")
 def video(ict_model, ict_model_dir, tmp_path_factory):
     """A complete 90-frame protocol capture (left, right, chin up, 2 blinks, a mouth opening,
@@ -36,7 +30,6 @@ def video(ict_model, ict_model_dir, tmp_path_factory):
     landscape like a TrueDepth video; simulated once."""
     tmp = tmp_path_factory.mktemp("select_frames")
     head = sim_head(ict_model, ict_model_dir, 3, tmp)
-    BLINKS_VISIBLE["video"] = "subjects" not in head.source
     cfg = simulator.SimConfig(protocol=trajectory.Protocol(n_frames=90), landscape=True, seed=3)
     cap, tru = simulator.write_capture(head, cfg, tmp / "capture", tmp / "truth", workers=2)
     return cap, artefacts.read_json(tru / "truth.json", simulator.TRUTH_FORMAT), tmp
@@ -85,7 +78,7 @@ def test_video_screening_catches_blinks_and_open_mouths(video, video_views):
     rep = {f["index"]: f for f in report["frames"]}
     for t in truth["frames"]:
         reasons = rep[t["index"]]["reasons"]
-        if t["eyes_closed"] and BLINKS_VISIBLE["video"] and rep[t["index"]]["status"] != "not_kept":
+        if t["eyes_closed"] and rep[t["index"]]["status"] != "not_kept":
             assert reasons and rep[t["index"]]["status"] == "rejected", (t["index"], reasons)
         if t["eyes_closed"] or t["mouth_open"]:
             assert rep[t["index"]]["status"] != "selected", (t["index"], reasons)
