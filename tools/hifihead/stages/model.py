@@ -45,7 +45,8 @@ def fetch_ict(download_dir: Path) -> None:
 
 @model.command("build-albedo")
 @click.argument("dataset", type=click.Path(path_type=Path))
-@click.option("--out", required=True, type=click.Path(path_type=Path), help="Albedo package folder to write, e.g. models/albedo.")
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Albedo package folder to write, e.g. models/albedo.")
 @click.option("--resolution", type=int, default=512, show_default=True, help="Map size of the model (UV tile 0).")
 @click.option("--components", type=int, default=None, help="Modes to keep [default: maps - 1, e.g. 199 from 200].")
 @click.option("--float32", "full", is_flag=True, help="Store the basis as float32 (default float16, half the size).")
