@@ -15,6 +15,7 @@ include: "rules/model.smk"
 include: "rules/synth.smk"
 include: "rules/ingest.smk"
 include: "rules/select_frames.smk"
+include: "rules/fit_init.smk"
 
 
 rule all:
@@ -23,3 +24,4 @@ rule all:
         MODEL_DIR,
         expand(rules.ingest.output.capture, capture=list(config["captures"])),
         expand(rules.select_frames.output.views, capture=list(config["captures"])),
+        expand(rules.fit_init.output.fit, capture=list(config["captures"])),
