@@ -169,10 +169,9 @@ def head_from_obj(head_obj: Path, extra_objs: list[Path], units: str | None,
     face_vertices: indices of the face region for scoring; default: all head vertices in front
     of the ears (z above the mesh's middle).
     """
-    raw = read_obj(head_obj.read_bytes()) if head_obj.is_file() else None
-    if raw is None:
+    if not head_obj.is_file():
         raise InputError(head_obj, "file not found")
-    units = units or detect_units(raw.vertices, head_obj)
+    units = units or detect_units(read_obj(head_obj.read_bytes()).vertices, head_obj)
     scale = UNITS[units]
     verts, tris, uvs, texs, tex_index = [], [], [], [], []
     offset = 0
