@@ -10,90 +10,16 @@ import numpy as np
 from .. import artefacts
 from ..errors import InputError
 
+from ..score.inputs import (read_landmarks, read_matrix, read_mesh, read_sidecar, read_truth,
+                            read_vertex_indices)
+
 GEOMETRY_FORMAT = "hifihead.geometry-score/1"
 TEXTURE_FORMAT = "hifihead.texture-score/1"
-TRUTH_FORMAT = "hifihead.capture-truth/1"
 
 
 @click.group()
 def score() -> None:
     """Score results against ground truth (geometry in mm, UV albedo)."""
-
-
-# --- input helpers ----------------------------------------------------------------------------
-
-def _read_mesh(path: Path, what: str) -> tuple[np.ndarray, np.ndarray]:
-    mesh = artefacts.read_ply(path)
-    faces = mesh.get("faces")
-    if faces is None or len(faces) == 0:
-        raise InputError(path, f"{what} mesh has no faces (a triangle mesh is needed)")
-    v = mesh["vertices"].astype(np.float64)
-    if not np.isfinite(v).all():
-        raise InputError(path, f"{what} mesh has non-finite vertex coordinates")
-    if faces.min() < 0 or faces.max() >= len(v):
-        raise InputError(path, f"{what} mesh has face indices out of range")
-    return v, faces
-
-
-def _unwrap(data, path: Path, keys: tuple[str, ...]):
-    if isinstance(data, dict):
-        for k in keys:
-            if k in data:
-                return data[k]
-        raise InputError(path, f"expected a JSON list or an object with one of {', '.join(keys)}")
-    return data
-
-
-def _read_indices(path: Path, n_vertices: int) -> np.ndarray:
-    data = _unwrap(artefacts.read_json(path), path, ("indices", "vertices", "face_vertices"))
-    try:
-        idx = np.asarray(data, np.int64).ravel()
-    except (TypeError, ValueError):
-        raise InputError(path, "face vertices must be a list of integer vertex indices") from None
-    if len(idx) < 3:
-        raise InputError(path, "face region needs at least 3 vertices")
-    if idx.min() < 0 or idx.max() >= n_vertices:
-        raise InputError(path, f"vertex index out of range for a mesh of {n_vertices} vertices")
-    return idx
-
-
-def _read_landmarks(data, path: Path) -> np.ndarray:
-    data = _unwrap(data, path, ("landmarks68", "landmarks"))
-    try:
-        lm = np.asarray(data, np.float64)
-    except (TypeError, ValueError):
-        lm = np.zeros(0)
-    if lm.shape != (68, 3) or not np.isfinite(lm).all():
-        raise InputError(path, f"landmarks must be 68 finite [x, y, z] points, got shape {lm.shape}")
-    return lm
-
-
-def _read_matrix(data, path: Path) -> np.ndarray:
-    data = _unwrap(data, path, ("gt_to_pred", "matrix", "model_to_camera"))
-    try:
-        t = np.asarray(data, np.float64).reshape(4, 4)
-    except (TypeError, ValueError):
-        raise InputError(path, "expected a 4x4 matrix (16 numbers, row-major, or 4 rows of 4)") from None
-    if not np.isfinite(t).all() or not np.allclose(t[3], [0, 0, 0, 1]):
-        raise InputError(path, "not an affine 4x4 matrix (last row must be 0 0 0 1)")
-    r = t[:3, :3]
-    s = np.cbrt(np.linalg.det(r))
-    if not s > 0 or not np.allclose(r.T @ r / s ** 2, np.eye(3), atol=1e-4):
-        raise InputError(path, "not a rigid or similarity transform")
-    return t
-
-
-def _read_truth(truth_dir: Path) -> tuple[dict, Path]:
-    path = truth_dir / "truth.json" if truth_dir.is_dir() or not truth_dir.suffix else truth_dir
-    return artefacts.read_json(path, TRUTH_FORMAT), path
-
-
-def _sidecar(pred: Path) -> dict:
-    side = pred.with_suffix(".json")
-    if not side.exists():
-        return {}
-    data = artefacts.read_json(side)
-    return data if isinstance(data, dict) else {}
 
 
 # --- geometry ---------------------------------------------------------------------------------
@@ -149,23 +75,23 @@ def geometry(pred: Path, truth_dir: Path | None, frame: int | None, camera: str 
         raise click.UsageError("give either --truth or --gt (with --gt-face-vertices and --gt-landmarks)")
     if pred_landmarks is not None and not similarity:
         raise click.UsageError("--pred-landmarks is only used with --similarity")
-    pv, pf = _read_mesh(pred, "predicted")
-    side = _sidecar(pred)
+    pv, pf = read_mesh(pred, "predicted")
+    side = read_sidecar(pred)
     source: dict = {"prediction": str(pred)}
     if truth_dir is not None:
         if gt_face_vertices or gt_landmarks or gt_to_pred:
             raise click.UsageError("--gt-face-vertices/--gt-landmarks/--gt-to-pred go with --gt, not --truth")
-        truth, truth_path = _read_truth(truth_dir)
+        truth, truth_path = read_truth(truth_dir)
         base = truth_path.parent
-        gv, gf = _read_mesh(base / truth["mesh"], "ground-truth")
-        face = _read_indices(base / truth["face_vertices"], len(gv))
-        lm = _read_landmarks(truth["landmarks68"], truth_path)
+        gv, gf = read_mesh(base / truth["mesh"], "ground-truth")
+        face = read_vertex_indices(base / truth["face_vertices"], len(gv))
+        lm = read_landmarks(truth["landmarks68"], truth_path)
         if frame is None:
             frame = int(side.get("reference_frame", side.get("frame", 0)))
         frames = {int(f["index"]): f for f in truth["frames"]}
         if frame not in frames:
             raise InputError(truth_path, f"no frame with index {frame} (have {min(frames)}-{max(frames)})")
-        t0 = _read_matrix(frames[frame]["model_to_camera"], truth_path)
+        t0 = read_matrix(frames[frame]["model_to_camera"], truth_path)
         camera = camera or side.get("camera", "stored")
         if camera == "upright":
             up = np.eye(4)
@@ -175,13 +101,13 @@ def geometry(pred: Path, truth_dir: Path | None, frame: int | None, camera: str 
     else:
         if gt_face_vertices is None or gt_landmarks is None:
             raise click.UsageError("--gt needs --gt-face-vertices and --gt-landmarks")
-        gv, gf = _read_mesh(gt, "ground-truth")
-        face = _read_indices(gt_face_vertices, len(gv))
-        lm = _read_landmarks(artefacts.read_json(gt_landmarks), gt_landmarks)
-        t0 = np.eye(4) if gt_to_pred is None else _read_matrix(artefacts.read_json(gt_to_pred), gt_to_pred)
+        gv, gf = read_mesh(gt, "ground-truth")
+        face = read_vertex_indices(gt_face_vertices, len(gv))
+        lm = read_landmarks(artefacts.read_json(gt_landmarks), gt_landmarks)
+        t0 = np.eye(4) if gt_to_pred is None else read_matrix(artefacts.read_json(gt_to_pred), gt_to_pred)
         source.update(gt_mesh=str(gt), gt_face_vertices=str(gt_face_vertices), gt_landmarks=str(gt_landmarks),
                       gt_to_pred=None if gt_to_pred is None else str(gt_to_pred))
-    plm = None if pred_landmarks is None else _read_landmarks(artefacts.read_json(pred_landmarks), pred_landmarks)
+    plm = None if pred_landmarks is None else read_landmarks(artefacts.read_json(pred_landmarks), pred_landmarks)
 
     result = geo.score(pv, pf, gv, gf, face, lm, gt_to_pred=t0, similarity=similarity, pred_landmarks=plm)
     report = {"inputs": source, **result.report,
@@ -240,7 +166,7 @@ def texture(pred: Path, truth_dir: Path | None, gt: Path | None, mask: Path | No
     source: dict = {"prediction": str(pred)}
     mask_path = mask
     if truth_dir is not None:
-        truth, truth_path = _read_truth(truth_dir)
+        truth, truth_path = read_truth(truth_dir)
         if not truth.get("albedo"):
             raise InputError(truth_path, "the ground truth has no albedo map (albedo is null)")
         gt = truth_path.parent / truth["albedo"]
