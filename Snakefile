@@ -16,6 +16,7 @@ include: "rules/synth.smk"
 include: "rules/ingest.smk"
 include: "rules/select_frames.smk"
 include: "rules/fit_init.smk"
+include: "rules/build_3dmm.smk"
 
 
 rule all:

@@ -20,6 +20,16 @@ demo:
   resolution: 1024   # albedo / normal map size of the demo head
   frames: 240
 
+# build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
+build_3dmm:
+  population: data/population
+  n_heads: 200
+  shard_size: 20      # heads per population job
+  seed: 0
+  resolution: 2048    # albedo / normal maps of the population (build-3dmm uses the meshes)
+  n_generated: 100000
+  out: models/augmented
+
 # Captures to process: name -> input files and how to read them.
 captures:
   demo:

@@ -1,0 +1,69 @@
+# build-3dmm at dataset scale: the source population is generated in shards (independent
+# jobs: subject i depends only on (seed, i)), indexed, then the augmented basis is built
+# (its 100k augmented models are generated on the fly, never stored).
+#   snakemake build_3dmm --cores 2
+#   snakemake build_3dmm --profile profiles/slurm     # the same rules on a SLURM cluster
+
+B3 = config["build_3dmm"]
+POPULATION = B3["population"]
+N_SHARDS = -(-B3["n_heads"] // B3["shard_size"])
+
+
+rule population_shard:
+    input:
+        MODEL_DIR,
+    output:
+        touch(f"{POPULATION}/.shards/{{shard}}.done"),
+    params:
+        first=lambda wc: int(wc.shard) * B3["shard_size"],
+    log:
+        f"logs/population/shard_{{shard}}.log",
+    threads: 1
+    resources:
+        mem_mb=3000,
+        runtime=30,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{HIFIHEAD} synth heads --model {input:q} --n {B3[n_heads]} --seed {B3[seed]} "
+        "--resolution {B3[resolution]} --first {params.first} --count {B3[shard_size]} "
+        "--out {POPULATION:q} > {log:q} 2>&1"
+
+
+rule population_index:
+    input:
+        model=MODEL_DIR,
+        shards=expand(f"{POPULATION}/.shards/{{shard}}.done", shard=range(N_SHARDS)),
+    output:
+        f"{POPULATION}/dataset.json",
+    log:
+        "logs/population/index.log",
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        # every subject exists by now: this only checks them and writes the index
+        "{HIFIHEAD} synth heads --model {input.model:q} --n {B3[n_heads]} --seed {B3[seed]} "
+        "--resolution {B3[resolution]} --out {POPULATION:q} > {log:q} 2>&1"
+
+
+rule build_3dmm:
+    input:
+        index=rules.population_index.output[0],
+        model=MODEL_DIR,
+    output:
+        basis=directory(B3["out"]),
+    log:
+        "logs/build_3dmm.log",
+    threads: 2
+    resources:
+        mem_mb=8000,
+        runtime=120,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{HIFIHEAD} build-3dmm {POPULATION:q} --model {input.model:q} --out {output.basis:q} "
+        "--n-generated {B3[n_generated]} --seed {B3[seed]} > {log:q} 2>&1"
