@@ -135,6 +135,20 @@ def decode_image(data: bytes, source: str | Path) -> np.ndarray:
     return img
 
 
+def encoded_image_size(data: bytes, source: str | Path) -> tuple[int, int]:
+    """(height, width) of encoded image bytes from the header alone (no pixel decode)."""
+    import io
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            w, h = im.size
+    except (UnidentifiedImageError, OSError):
+        raise InputError(source, "cannot be decoded as an image") from None
+    return h, w
+
+
 def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> None:
     """Write an RGB(A) or greyscale uint8/uint16 image as PNG or JPEG (by suffix), atomically."""
     path = Path(path)

@@ -137,7 +137,7 @@ def _read_pair(cpath: Path, dpath: Path) -> tuple[bytes, np.ndarray]:
         jpeg = cpath.read_bytes()
     except OSError as e:
         raise InputError(cpath, f"cannot be read ({e.strerror or e})") from None
-    ch, cw = artefacts.decode_image(jpeg, cpath).shape[:2]
+    ch, cw = artefacts.encoded_image_size(jpeg, cpath)    # the writer decodes it fully
     depth = decode_depth_png(artefacts.read_image(dpath), dpath)
     if depth.shape != (ch, cw):
         raise InputError(dpath, f"depth is {depth.shape[1]}x{depth.shape[0]} but its colour image "
