@@ -226,37 +226,110 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray | None =
     for name, values in (vertex_attributes or {}).items():
         fields.append((name, "f4"))
         columns.append(np.asarray(values, np.float32))
-    vert = np.empty(len(vertices), dtype=fields)
+    vert = np.empty(len(vertices), dtype=[(n, "<" + t) for n, t in fields])
     for (name, _), col in zip(fields, columns):
         vert[name] = col
-    elements = [PlyElement.describe(vert, "vertex")]
+    # Written directly (plyfile writes list properties row by row: 0.3 s for 50k faces).
+    types = {"f4": "float", "u1": "uchar"}
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {len(vert)}"]
+    header += [f"property {types[t]} {name}" for name, t in fields]
+    body = [vert.tobytes()]
     if faces is not None:
-        face = np.empty(len(faces), dtype=[("vertex_indices", "i4", (3,))])
-        face["vertex_indices"] = np.asarray(faces, np.int32)
-        elements.append(PlyElement.describe(face, "face"))
-    with atomic_file(path) as tmp:
-        PlyData(elements, text=False, byte_order="<").write(str(tmp))
+        face = np.empty(len(faces), dtype=[("n", "u1"), ("i", "<i4", (3,))])
+        face["n"], face["i"] = 3, np.asarray(faces, np.int32)
+        header += [f"element face {len(face)}", "property list uchar int vertex_indices"]
+        body.append(face.tobytes())
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        f.write(("\n".join(header + ["end_header"]) + "\n").encode("ascii"))
+        for b in body:
+            f.write(b)
 
 
 def read_ply(path: str | Path) -> dict[str, np.ndarray]:
     """Read a PLY: ``vertices`` (N, 3), and ``faces`` (F, 3), ``colors``, ``normals`` if present."""
     path = Path(path)
     try:
-        ply = PlyData.read(str(path))
+        fast = _read_triangle_ply(path)
+        if fast is not None:
+            v, faces = fast
+        else:
+            ply = PlyData.read(str(path))
+            v = ply["vertex"].data
+            faces = np.stack(ply["face"].data["vertex_indices"]) if "face" in ply else None
     except FileNotFoundError:
         raise InputError(path, "file not found") from None
     except Exception as e:  # plyfile raises several types for malformed files
         raise InputError(path, f"not a valid PLY file ({e})") from None
-    v = ply["vertex"].data
     out = {"vertices": np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float32)}
     names = v.dtype.names
     if {"nx", "ny", "nz"} <= set(names):
         out["normals"] = np.stack([v["nx"], v["ny"], v["nz"]], axis=1)
     if {"red", "green", "blue"} <= set(names):
         out["colors"] = np.stack([v["red"], v["green"], v["blue"]], axis=1)
-    if "face" in ply:
-        faces = np.stack(ply["face"].data["vertex_indices"])
+    if faces is not None:
         if faces.ndim != 2 or faces.shape[1] != 3:
             raise InputError(path, "faces must be triangles")
         out["faces"] = faces.astype(np.int64)
     return out
+
+
+_PLY_SCALARS = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+                "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+                "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _read_triangle_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """Fast path of :func:`read_ply` for the common layout: binary little-endian, a vertex
+    element of scalars, then optionally a face element whose every list holds 3 indices
+    (checked). Returns (vertex records, faces (F, 3)) or None for anything else (plyfile
+    reads those; it parses list properties row by row, 0.4 s for 50k faces)."""
+    with open(path, "rb") as f:
+        data = f.read()
+    end = data.find(b"end_header\n")
+    if not data.startswith(b"ply\n") or end < 0:
+        return None
+    lines = data[:end].decode("ascii", "replace").split("\n")[1:]
+    elements: list[list] = []                 # [name, count, [(prop, dtype) | ("list", count_t, idx_t)]]
+    for line in lines:
+        w = line.split()
+        if not w or w[0] in ("comment", "obj_info"):
+            continue
+        if w[0] == "format":
+            if w[1:] != ["binary_little_endian", "1.0"]:
+                return None
+        elif w[0] == "element":
+            elements.append([w[1], int(w[2]), []])
+        elif w[0] == "property" and elements:
+            if w[1] == "list":
+                if w[2] not in _PLY_SCALARS or w[3] not in _PLY_SCALARS:
+                    return None
+                elements[-1][2].append(("list", _PLY_SCALARS[w[2]], _PLY_SCALARS[w[3]]))
+            elif w[1] in _PLY_SCALARS:
+                elements[-1][2].append((w[2], _PLY_SCALARS[w[1]]))
+            else:
+                return None
+        else:
+            return None
+    if not elements or elements[0][0] != "vertex" or any(p[0] == "list" for p in elements[0][2]):
+        return None
+    if len(elements) > 2 or (len(elements) == 2 and (elements[1][0] != "face" or len(elements[1][2]) != 1
+                                                     or elements[1][2][0][0] != "list")):
+        return None
+    vdtype = np.dtype([(n, "<" + t) for n, t in elements[0][2]])
+    body = memoryview(data)[end + len(b"end_header\n"):]
+    nv = elements[0][1]
+    if len(body) < nv * vdtype.itemsize:
+        raise ValueError("file ends inside the vertex data")
+    verts = np.frombuffer(body, vdtype, nv)
+    if len(elements) == 1:
+        return verts, None
+    _, count_t, idx_t = elements[1][2][0]
+    fdtype = np.dtype([("n", "<" + count_t), ("i", "<" + idx_t, (3,))])
+    rest = body[nv * vdtype.itemsize:]
+    nf = elements[1][1]
+    if len(rest) != nf * fdtype.itemsize:
+        return None                            # not all triangles (or trailing data): general reader
+    faces = np.frombuffer(rest, fdtype, nf)
+    if not np.all(faces["n"] == 3):
+        return None
+    return verts, faces["i"]

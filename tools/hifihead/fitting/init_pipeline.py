@@ -5,6 +5,7 @@ See ``stages/fit_init.py`` for the output folder layout.
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -16,8 +17,7 @@ from ..color import srgb_decode, srgb_encode
 from ..errors import InputError
 from ..geometry import vertex_normals
 from ..model import package
-from ..render.uv import nearest_inside
-from ..synth.face_uv import face_triangles
+from ..render.uv import nearest_inside_approx
 from . import landmarks as L
 from . import shape_init, texture_init
 
@@ -40,10 +40,30 @@ def view_landmarks(views: list[dict], model: package.MorphableModel) -> list[sha
     return out
 
 
+def _one_blas_thread():
+    """Single-threaded BLAS for this stage: its matrices are small (K x 3L with K ~ 100,
+    L ~ 1000), and OpenBLAS's worker threads cost more than they gain; on a loaded 2-core
+    machine they spin against other processes (the shape fit measured 1.25 s with two
+    threads, 0.16-0.24 s with one)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:                      # optional: only a speed-up
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None = None,
         resolution: int = 512, n_components: int | None = None, shape_reg: float = 1.0,
         albedo_reg: float = 1.0, iterations: int = 8, levels: int = 5) -> dict:
     """Run fit-init; writes OUT atomically and returns the fit-init.json document."""
+    with _one_blas_thread():
+        return _run(views_dir, out, model_dir, albedo_dir, resolution, n_components, shape_reg,
+                    albedo_reg, iterations, levels)
+
+
+def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, resolution: int,
+         n_components: int | None, shape_reg: float, albedo_reg: float, iterations: int,
+         levels: int) -> dict:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     doc = artefacts.read_json(views_dir / "views.json", VIEWS_FORMAT)
@@ -71,8 +91,9 @@ def run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None = N
     timings["shape_s"] = time.perf_counter() - t_shape
 
     t1 = time.perf_counter()
-    layout = texture_init.texel_layout(model.uv, model.triangle_uv, face_triangles(model), resolution)
+    layout = texture_init.texel_layout(model.uv, model.triangle_uv, model.face_triangles(), resolution)
     colours, weights, hulls = [], [], []
+    P_model, N_model = texture_init.bake_texels(layout, V, Nrm, model.triangles)   # once, moved per view
     for v, T in zip(views, fit.poses):
         K = Intrinsics.from_json(v["color_intrinsics"])
         img = artefacts.read_image(views_dir / v["color"])
@@ -80,7 +101,8 @@ def run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None = N
             raise InputError(views_dir / v["color"], f"image shape {img.shape} does not match its intrinsics")
         lin = srgb_decode(img[..., :3].astype(np.float32) / 255.0)
         R, t = T[:3, :3], T[:3, 3]
-        col, w, pix = texture_init.unwrap_view(V @ R.T + t, Nrm @ R.T, model.triangles, layout, lin, K)
+        texels = (P_model @ R.T + t, N_model @ R.T)
+        col, w, pix = texture_init.unwrap_view(V @ R.T + t, None, model.triangles, layout, lin, K, texels=texels)
         pts2d = np.array([[np.nan, np.nan] if p is None else p for p in v["landmarks"]["points2d"]], np.float64)
         hulls.append(texture_init.sample_mask(texture_init.hull_mask(pts2d, K), pix))
         colours.append(col), weights.append(w)
@@ -99,7 +121,7 @@ def run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None = N
         filled = np.where(covered[..., None], blend, fitted)        # unseen texels from the model
         timings["albedo_s"] = time.perf_counter() - t2
     else:
-        rows, cols = nearest_inside(covered) if covered.any() else (None, None)
+        rows, cols = nearest_inside_approx(covered) if covered.any() else (None, None)
         filled = blend if rows is None else np.where(covered[..., None], blend, blend[rows, cols])
 
     front_T = fit.poses[front]

@@ -140,10 +140,10 @@ def fit_shape(mean: np.ndarray, identity: np.ndarray, vertex_sets: dict, views: 
 
 
 def _spd_solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Solve a symmetric positive-definite system by Cholesky (K is small)."""
-    import scipy.linalg
-
-    return scipy.linalg.cho_solve(scipy.linalg.cho_factor(a), b)
+    """Solve a symmetric positive-definite system (K is small) by Cholesky, in numpy (scipy.linalg
+    would cost the command its import time)."""
+    L = np.linalg.cholesky(a)
+    return np.linalg.solve(L.T, np.linalg.solve(L, b))
 
 
 def _huber(r: np.ndarray, delta: float) -> np.ndarray:

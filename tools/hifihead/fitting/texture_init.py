@@ -2,7 +2,7 @@
 
 1. ``texel_layout``: which face triangle / barycentric each texel of the UV map covers.
 2. ``unwrap_view``: per texel, the camera-frame surface point of the fitted shape, projected
-   into the view; visible where the ray-cast depth agrees; colour sampled bilinearly
+   into the view; visible where the z-buffer depth (``render.zbuffer``) agrees; colour sampled bilinearly
    (linear RGB) and a quality weight = cos(normal, view ray).
 3. ``view_masks``: each texel goes to the view that sees it best, the views' landmark hulls
    (the detected face region) preferred and the front view favoured inside its hull (the
@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from ..capture.camera import Intrinsics
-from ..render.raycast import raycast
-from ..render.uv import bake_vertex_attribute, nearest_inside, uv_rasterize
+from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy
+from ..render.zbuffer import rasterize
 
 
 @dataclass
@@ -36,7 +36,7 @@ class TexelLayout:
 def texel_layout(uv: np.ndarray, triangle_uv: np.ndarray, face_triangles: np.ndarray,
                  resolution: int) -> TexelLayout:
     """Rasterise the face triangles (F',) of UV tile 0 at ``resolution``."""
-    tid, bary = uv_rasterize(uv, triangle_uv[face_triangles], resolution, tile=0)
+    tid, bary = uv_rasterize_numpy(uv, triangle_uv[face_triangles], resolution, tile=0)
     tri = np.where(tid >= 0, np.asarray(face_triangles)[np.maximum(tid, 0)], -1)
     return TexelLayout(tri.astype(np.int64), bary)
 
@@ -46,9 +46,21 @@ def bake(layout: TexelLayout, values: np.ndarray, triangles: np.ndarray) -> np.n
     return bake_vertex_attribute(values, triangles, layout.triangle, layout.bary)
 
 
-def unwrap_view(vertices_cam: np.ndarray, normals_cam: np.ndarray, triangles: np.ndarray,
+def bake_texels(layout: TexelLayout, vertices: np.ndarray, normals: np.ndarray, triangles: np.ndarray,
+                T: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Texel surface points and normals (R, R, 3) float64 of a shape (N, 3) with normals
+    (N, 3); with a rigid transform T (4, 4), in its frame (points moved, normals rotated)."""
+    PN = bake(layout, np.concatenate([vertices, normals], axis=1), triangles).astype(np.float64)
+    P, N = PN[..., :3], PN[..., 3:]
+    if T is not None:
+        P, N = P @ T[:3, :3].T + T[:3, 3], N @ T[:3, :3].T
+    return P, N
+
+
+def unwrap_view(vertices_cam: np.ndarray, normals_cam: np.ndarray | None, triangles: np.ndarray,
                 layout: TexelLayout, image: np.ndarray, K: Intrinsics, depth_tol: float = 0.004,
-                edge_px: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                edge_px: int = 2, texels: tuple[np.ndarray, np.ndarray] | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Partial texture of one view.
 
     vertices_cam, normals_cam: (N, 3) fitted shape in the view's camera frame; triangles (F, 3)
@@ -56,10 +68,19 @@ def unwrap_view(vertices_cam: np.ndarray, normals_cam: np.ndarray, triangles: np
     Returns colour (R, R, 3) float32, weight (R, R) float32 in [0, 1] (0 = unseen) and the
     texels' pixel coordinates (R, R, 2) (NaN where unseen). Pixels within ``edge_px`` of the
     rendered silhouette are not used: a small shape or pose error there samples background.
+    texels: optional (points, normals) (R, R, 3) of the texels in this camera frame, e.g.
+    ``bake_texels`` once in model coordinates, moved rigidly per view (barycentric
+    interpolation commutes with rigid motions); then ``normals_cam`` is not used.
     """
-    P = bake(layout, vertices_cam, triangles).astype(np.float64)
-    N = bake(layout, normals_cam, triangles).astype(np.float64)
-    frag = raycast(vertices_cam, triangles, K)
+    if texels is None:
+        P = bake(layout, vertices_cam, triangles).astype(np.float64)
+        N = bake(layout, normals_cam, triangles).astype(np.float64)
+    else:
+        P, N = (np.asarray(x, np.float64) for x in texels)
+    V = np.asarray(vertices_cam, np.float64)
+    vz = np.where(V[:, 2] > 1e-9, V[:, 2], 1.0)
+    frag = rasterize(np.stack([K.fx * V[:, 0] / vz + K.cx, K.fy * V[:, 1] / vz + K.cy], axis=1), triangles,
+                     K.width, K.height, depth=V[:, 2])            # visibility: z-buffer depth per pixel
     inside = layout.mask & (P[..., 2] > 1e-3)
     z = np.where(inside, P[..., 2], 1.0)
     px = K.fx * P[..., 0] / z + K.cx
@@ -133,7 +154,7 @@ def pyramid_blend(images: list[np.ndarray], masks: np.ndarray, levels: int = 5) 
     for img, m in zip(images, masks):
         if not m.any():
             continue
-        rows, cols = nearest_inside(m > 0)
+        rows, cols = nearest_inside_approx(m > 0)      # padding only: the chamfer nearest will do
         img = np.ascontiguousarray(img[rows, cols], np.float32)
         gi, gm = [img], [np.ascontiguousarray(m, np.float32)]
         for _ in range(levels - 1):

@@ -79,9 +79,8 @@ class FaceUV:
 
 def face_triangles(model: MorphableModel) -> np.ndarray:
     """Indices (F',) of the face-part triangles whose UVs lie in tile 0 (the face map)."""
-    face = model.triangle_part == model.part_names.index("face")
-    in_tile = np.floor(model.uv[model.triangle_uv, 0].mean(axis=1)) == FACE_TILE
-    return np.flatnonzero(face & in_tile)
+    assert FACE_TILE == 0
+    return model.face_triangles()
 
 
 def vertex_uv(model: MorphableModel, triangles: np.ndarray) -> np.ndarray:
