@@ -15,7 +15,9 @@ include: "rules/model.smk"
 include: "rules/synth.smk"
 include: "rules/ingest.smk"
 include: "rules/select_frames.smk"
+include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
+include: "rules/optimize.smk"
 include: "rules/build_3dmm.smk"
 
 
@@ -26,3 +28,4 @@ rule all:
         expand(rules.ingest.output.capture, capture=list(config["captures"])),
         expand(rules.select_frames.output.views, capture=list(config["captures"])),
         expand(rules.fit_init.output.fit, capture=list(config["captures"])),
+        expand(rules.optimize.output.fit, capture=list(config["captures"])),

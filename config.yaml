@@ -20,6 +20,36 @@ demo:
   resolution: 1024   # albedo / normal map size of the demo head
   frames: 240
 
+# The global PCA albedo model of fit-init and optimize (`hifihead model build-albedo`), built
+# from a synthetic population of its own (n_heads maps -> n_heads - 1 modes). Held-out
+# reconstruction of 30 unseen population maps at 512 px (scripts/eval_albedo_size.py):
+# 25 heads 3.06/255 sRGB RMSE, 50 heads 2.74, 100 heads 2.48, 200 heads (the paper's) 2.36;
+# 50 heads take ~32 s to generate (two shards in parallel) and keep fit-init's albedo fit
+# small (see README: Fitting evaluation).
+# The seed must differ from demo.seed, build_3dmm.seed and the evaluation heads' (1000).
+albedo:
+  population: data/albedo-population
+  n_heads: 50
+  shard_size: 25      # heads per population job
+  seed: 1
+  resolution: 512
+  out: models/albedo
+
+# optimize: the multiview RGB-D optimisation (hifihead optimize). `model` is the shape basis
+# (the ICT package, or build_3dmm.out once built); every other key is a setting of
+# hifihead/fitting/settings.py (defaults shown; any may be left out). Units of the weights:
+# linear RGB, mm^2 of depth, px^2 of a 300-px crop, coefficients in std.
+optimize:
+  model: models/ict
+  iterations: 150
+  lr: 0.05                 # Adam, x lr_decay every lr_decay_every steps (paper)
+  crop_size: 300
+  weights: {rgb: 20.0, depth: 1.0, identity: 0.5, landmarks: 0.02, shape_reg: 0.001, albedo_reg: 0.001}
+  depth_clip_mm2: {default: 16.0, up: 4.0}   # truncation of the squared depth error (reference code)
+  depth_mask_grow: 0.04    # depth loss over the face oval dilated by this x crop size (reaches the jaw)
+  identity_every: 30       # identity-network gradient refreshed every k steps, reused between
+  expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)
+
 # build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
 build_3dmm:
   population: data/population

@@ -16,6 +16,8 @@ rule population_shard:
         touch(f"{POPULATION}/.shards/{{shard}}.done"),
     params:
         first=lambda wc: int(wc.shard) * B3["shard_size"],
+        # the last shard holds the remainder when n_heads is not a multiple of shard_size
+        n_subjects=lambda wc: min(B3["shard_size"], B3["n_heads"] - int(wc.shard) * B3["shard_size"]),
     log:
         f"logs/population/shard_{{shard}}.log",
     threads: 1
@@ -26,8 +28,8 @@ rule population_shard:
         "../envs/hifihead.yaml"
     shell:
         "{HIFIHEAD} synth heads --model {input:q} --n {B3[n_heads]} --seed {B3[seed]} "
-        "--resolution {B3[resolution]} --first {params.first} --count {B3[shard_size]} "
-        "--out {POPULATION:q} > {log:q} 2>&1"
+        "--resolution {B3[resolution]} --first {params.first} --count {params.n_subjects} "
+        "--no-index --out {POPULATION:q} > {log:q} 2>&1"
 
 
 rule population_index:

@@ -1,12 +1,12 @@
-# fit-init: landmark shape fit + blended UV texture from the selected views.
-# (The albedo model joins once a population is configured for it; without it fit-init
-# blends the texture and skips the albedo coefficients.)
+# fit-init: landmark shape fit + blended UV texture from the selected views, and the albedo
+# model's coefficients fitted to the blend (the albedo model: rules/albedo.smk).
 
 
 rule fit_init:
     input:
         views=rules.select_frames.output.views,
         model=MODEL_DIR,
+        albedo=ALBEDO_DIR,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/fit-init"),
     log:
@@ -18,4 +18,5 @@ rule fit_init:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} fit-init {input.views:q} --out {output.fit:q} --model {input.model:q} > {log:q} 2>&1"
+        "{HIFIHEAD} fit-init {input.views:q} --out {output.fit:q} --model {input.model:q} "
+        "--albedo {input.albedo:q} > {log:q} 2>&1"

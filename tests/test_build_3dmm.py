@@ -175,7 +175,24 @@ def test_pca_matches_svd_and_grows_incrementally():
     ms = iterative.ModelSet(x[:4])
     ms.add(x[4:9])
     ms.add(x[9:])
-    np.testing.assert_allclose(ms.pca(0.999).sigma, b.sigma, rtol=1e-10)
+    # the set stores float32 offsets from its first rows' mean: float32-level agreement
+    np.testing.assert_allclose(ms.pca(0.999).sigma, b.sigma, rtol=1e-5)
+    np.testing.assert_allclose(np.abs(ms.pca(0.999).components @ vt[:k].T), np.eye(k), atol=1e-4)
+    np.testing.assert_allclose(ms.rows, x, atol=1e-6)
+
+
+def test_float32_model_set_fits_like_float64(faces):
+    """Stored as float32 offsets, the set's basis fits unseen shapes as the float64 PCA does."""
+    x = gen.generate_batch(faces, range(60), SEED)
+    held = gen.generate_batch(faces, range(500, 520), SEED)
+    ms = iterative.ModelSet(x[:N_SOURCES])
+    for i in range(N_SOURCES, 60, 16):
+        ms.add(x[i:i + 16])
+    e32 = iterative.fit_errors(ms.pca(0.999), held)
+    e64 = iterative.fit_errors(iterative.pca(x, 0.999), held)
+    assert ms.pca(0.999).k == iterative.pca(x, 0.999).k
+    np.testing.assert_allclose(e32, e64, atol=1e-9)          # metres: a nanometre
+    assert all(b.dtype == np.float32 for b in ms._blocks)
 
 
 @pytest.fixture(scope="module")
@@ -242,3 +259,111 @@ def test_hard_region_without_band_is_fitted_on_the_region():
     w[:10] = 1
     out = gen.replace_region(a, a @ gen.rotation(5, 0, 0).T + 0.1, w)
     np.testing.assert_allclose(out, a, atol=1e-12)
+
+
+# --- evaluation: exact streamed direct PCA, fitting protocol ------------------------------------
+
+def _mirror_closed_set(nv: int = 36, n_pairs: int = 15, seed: int = 0):
+    """A small symmetric topology (n_pairs vertex pairs + midline vertices) and a generator of
+    a mirror-closed set: model 2j + 1 is the mirror of model 2j."""
+    from hifihead.augment import evaluate  # noqa: F401
+    rng = np.random.default_rng(seed)
+    sym = np.arange(nv)
+    sym[:n_pairs], sym[n_pairs:2 * n_pairs] = np.arange(n_pairs, 2 * n_pairs), np.arange(n_pairs)
+    base = rng.standard_normal((12, nv, 3))
+
+    def models(idx):
+        out = []
+        for i in idx:
+            r = np.random.default_rng([5, i // 2])
+            v = base[r.integers(12)] * r.uniform(0.5, 1.5) + r.standard_normal((nv, 3)) * 0.1 + 0.3
+            out.append(gen.mirror(v, sym) if i % 2 else v)
+        return np.stack(out)
+    return sym, models
+
+
+def test_streamed_mirror_pca_is_the_exact_pca_of_the_whole_set():
+    from hifihead.augment import evaluate
+    sym, models = _mirror_closed_set()
+    b, summary = evaluate.streamed_mirror_pca(models, 400, sym, models([0])[0], max_components=200, batch=37)
+    full = iterative.pca(models(range(400)), 1.0)
+    assert summary["generated"] == 200 and b.k == full.k == 108        # rank: 3 V
+    assert summary["dims_plus"] + summary["dims_minus"] == 108
+    np.testing.assert_allclose(b.sigma, full.sigma, rtol=1e-9)
+    np.testing.assert_allclose(b.mean, full.mean, atol=1e-12)
+    np.testing.assert_allclose(b.components @ b.components.T, np.eye(b.k), atol=1e-10)
+    # the same subspaces (the spectrum is simple here)
+    np.testing.assert_allclose(np.abs(b.components[:100] @ full.components[:100].T), np.eye(100), atol=1e-8)
+    held = models(range(1000, 1010))
+    for k in (5, 30, 80):
+        assert iterative.fit_errors(b.truncated(k), held).mean() == pytest.approx(
+            iterative.fit_errors(full.truncated(k), held).mean(), rel=1e-9)
+    with pytest.raises(ValueError):
+        evaluate.streamed_mirror_pca(models, 401, sym, models([0])[0])
+
+
+def test_mirror_split_is_orthonormal_and_splits_the_mirror():
+    from hifihead.augment import evaluate
+    sym, models = _mirror_closed_set()
+    split = evaluate.mirror_split(sym)
+    y = models([0]).reshape(1, -1)
+    my = gen.mirror(y.reshape(-1, 3), sym).reshape(1, -1)
+    zp, zm = split.project(y)
+    zp2, zm2 = split.project(my)
+    np.testing.assert_allclose(zp2, zp, atol=1e-12)            # + space: mirror-invariant
+    np.testing.assert_allclose(zm2, -zm, atol=1e-12)           # - space: sign flips
+    basis = np.concatenate([split.lift(np.eye(zp.shape[1]), None), split.lift(None, np.eye(zm.shape[1]))])
+    np.testing.assert_allclose(basis @ basis.T, np.eye(split.d), atol=1e-12)
+    np.testing.assert_allclose(split.lift(zp, None) + split.lift(None, zm), y, atol=1e-12)
+
+
+def test_fit_protocol_ignores_rigid_pose_and_reaches_zero_in_the_span(faces):
+    from hifihead.augment import evaluate
+    x = gen.generate_batch(faces, range(40), SEED)
+    basis = iterative.pca(x, 1.0)
+    held = gen.generate_batch(faces, range(900, 904), SEED)
+    moved = held @ gen.rotation(4.0, -3.0, 2.0).T + [0.01, -0.02, 0.005]
+    a = evaluate.error_curve(basis, held, [5, 20])
+    b = evaluate.error_curve(basis, moved, [5, 20])
+    for k in (5, 20):
+        assert b[k]["mean_mm"] == pytest.approx(a[k]["mean_mm"], rel=0.02)
+    assert a[20]["mean_mm"] < a[5]["mean_mm"]
+    # a training shape moved rigidly is fitted exactly with every component
+    d, _ = evaluate.fit(basis, x[3:4] @ gen.rotation(3.0, 2.0, -1.0).T + 0.01, basis.k)
+    assert d.max() < 1e-6
+    # a package's identity (one std per mode) comes back as the same orthonormal basis
+    class _Pkg:
+        pass
+    pkg = _Pkg()
+    pkg.identity = basis.scaled(faces.n_vertices)[None].transpose(1, 0, 2, 3).reshape(basis.k, -1, 3)
+    pkg.mean = basis.mean.reshape(-1, 3)
+    back = evaluate.basis_from_package(pkg, np.arange(faces.n_vertices))
+    np.testing.assert_allclose(back.sigma, basis.sigma, rtol=1e-6)
+    np.testing.assert_allclose(np.abs((back.components * basis.components).sum(axis=1)), 1, atol=1e-6)
+
+
+def test_synth_heads_no_index_leaves_the_index_to_a_final_run(ict_model_dir, tmp_path, run_cli):
+    out = tmp_path / "pop"
+    for first in (0, 1):
+        r = run_cli("synth", "heads", "--model", ict_model_dir, "--n", 2, "--resolution", 64, "--first", first,
+                    "--count", 1, "--no-index", "--out", out)
+        assert r.exit_code == 0, r.output
+        assert not (out / "dataset.json").exists()
+    r = run_cli("synth", "heads", "--model", ict_model_dir, "--n", 2, "--resolution", 64, "--out", out)
+    assert r.exit_code == 0 and "skipped 2" in r.output and (out / "dataset.json").exists()
+
+
+def test_sampled_mirror_pca_is_the_exact_pca_of_its_sample():
+    from hifihead.augment import evaluate
+    sym, models = _mirror_closed_set()
+    b, summary = evaluate.sampled_mirror_pca(models, 1000, 60, sym, models([0])[0], seed=4, batch=17)
+    pairs = np.sort(np.random.default_rng(4).choice(500, size=60, replace=False))
+    sample = models([int(i) for j in pairs for i in (2 * j, 2 * j + 1)])
+    full = iterative.pca(sample, 1.0)
+    assert summary["sampled_models"] == 120 and b.k == full.k
+    np.testing.assert_allclose(b.sigma, full.sigma, rtol=1e-9)
+    np.testing.assert_allclose(b.mean, full.mean, atol=1e-12)
+    held = models(range(2000, 2010))
+    for k in (5, 40, 100):
+        assert iterative.fit_errors(b.truncated(k), held).mean() == pytest.approx(
+            iterative.fit_errors(full.truncated(k), held).mean(), rel=1e-9)

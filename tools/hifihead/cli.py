@@ -21,6 +21,8 @@ STAGES = {
     "ingest": ("ingest", "ingest"),
     "select-frames": ("select_frames", "select_frames"),
     "fit-init": ("fit_init", "fit_init"),
+    "optimize": ("optimize", "optimize"),
+    "baseline": ("baseline", "baseline"),
     "score": ("score", "score"),
     "build-3dmm": ("build_3dmm", "build_3dmm"),
 }

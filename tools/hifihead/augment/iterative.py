@@ -40,20 +40,36 @@ class Basis:
         return (self.components * self.sigma[:, None]).reshape(self.k, n_vertices, 3)
 
 
-def _basis_from_gram(x: np.ndarray, gram: np.ndarray, variance: float,
-                     max_components: int | None) -> Basis:
+def _basis_from_gram(x, gram: np.ndarray, variance: float, max_components: int | None,
+                     offset: np.ndarray | None = None) -> Basis:
     """PCA of rows x (n, D) given their raw Gram matrix x x^T (n, n): centre it, take its
-    eigenvectors (the left singular vectors), map them to components. Economy: n << D."""
-    n = len(x)
-    mean = x.mean(axis=0)
+    eigenvectors (the left singular vectors), map them to components. Economy: n << D.
+
+    x: an (n, D) array, or a list of row blocks (n_i, D) that stack to it (any float dtype:
+    products are taken block by block in float64); offset: (D,) added to the mean, when the
+    rows are stored relative to it.
+    """
+    blocks = x if isinstance(x, list) else [x]
+    n = int(sum(len(b) for b in blocks))
+    d = blocks[0].shape[1]
+    mean = sum(np.asarray(b, np.float64).sum(axis=0) for b in blocks) / n
     r = gram.mean(axis=0)
     gc = gram - r[None, :] - r[:, None] + r.mean()        # = (x - mean)(x - mean)^T
-    evals, evecs = np.linalg.eigh(gc)
+    total = max(float(np.trace(gc)), 0.0)                 # the sum of all eigenvalues
+    if max_components is not None and max_components < n:
+        # only the top max_components eigenpairs can be kept, and the variance fraction
+        # needs only them and the trace: LAPACK syevr forms just those eigenvectors
+        from scipy.linalg import eigh
+        evals, evecs = eigh(gc, subset_by_index=[n - max_components, n - 1], driver="evr",
+                            overwrite_a=True, check_finite=False)
+    else:
+        evals, evecs = np.linalg.eigh(gc)
+    del gc
     order = np.argsort(evals)[::-1]
     evals, evecs = np.clip(evals[order], 0.0, None), evecs[:, order]
-    total = evals.sum()
+    full_mean = mean if offset is None else mean + offset
     if total <= 0:
-        return Basis(mean, np.zeros((0, x.shape[1])), np.zeros(0))
+        return Basis(full_mean, np.zeros((0, d)), np.zeros(0))
     k = int(np.searchsorted(np.cumsum(evals) / total, variance - 1e-12) + 1)
     k = min(k, int((evals > total * 1e-12).sum()))
     if max_components is not None:
@@ -61,8 +77,13 @@ def _basis_from_gram(x: np.ndarray, gram: np.ndarray, variance: float,
     s = np.sqrt(evals[:k])
     # right singular vectors from the left ones; (x - mean) = x - 1 mean^T, expanded so the
     # centred copy of x is never made
-    comps = (evecs[:, :k].T @ x - np.outer(evecs[:, :k].sum(axis=0), mean)) / s[:, None]
-    return Basis(mean, comps, s / np.sqrt(max(n - 1, 1)))
+    comps = -np.outer(evecs[:, :k].sum(axis=0), mean)
+    i = 0
+    for b in blocks:
+        comps += evecs[i:i + len(b), :k].T @ np.asarray(b, np.float64)
+        i += len(b)
+    comps /= s[:, None]
+    return Basis(full_mean, comps, s / np.sqrt(max(n - 1, 1)))
 
 
 def pca(shapes: np.ndarray, variance: float = 0.999, max_components: int | None = None) -> Basis:
@@ -73,38 +94,56 @@ def pca(shapes: np.ndarray, variance: float = 0.999, max_components: int | None 
 
 
 class ModelSet:
-    """The growing model set S of Algorithm 1: rows (n, D) in a buffer that doubles, and
-    their Gram matrix, updated by the new rows only (PCA then costs O(n^2) + one (n, n)
-    eigen-decomposition, not a fresh O(n^2 D) product every iteration)."""
+    """The growing model set S of Algorithm 1 and its Gram matrix, updated by the new rows
+    only (PCA then costs O(n^2) + one (n, n) eigen-decomposition, not a fresh O(n^2 D)
+    product every iteration).
+
+    Memory: the rows (n, D) are kept as float32 offsets from the initial set's mean (a few
+    mm, so float32 loses ~1e-9 m), in blocks that are never copied when the set grows; the
+    Gram matrix (n, n) is float64 (its centring subtracts large terms) and grows by a quarter
+    of its size at a time. At 5,350 models of 6,706 vertices: 0.43 GB of rows, 0.23 GB of
+    Gram, where float64 rows in a doubling buffer come to 1.0 GB at capacity 6,400 plus the
+    0.5 GB copied while growing (computed, not measured).
+    """
+
+    _BLOCK = 512          # rows per float64 product when updating the Gram matrix
 
     def __init__(self, shapes: np.ndarray):
         x = np.asarray(shapes, np.float64).reshape(len(shapes), -1)
-        self._x = x.copy()
-        self._g = x @ x.T
-        self.n = len(x)
+        self.offset = x.mean(axis=0)
+        self._blocks: list[np.ndarray] = []
+        self._g = np.zeros((0, 0))
+        self.n = 0
+        self.add(shapes)
 
     def add(self, shapes: np.ndarray) -> None:
-        y = np.asarray(shapes, np.float64).reshape(len(shapes), -1)
+        y = (np.asarray(shapes, np.float64).reshape(len(shapes), -1) - self.offset).astype(np.float32)
         n, m = self.n, len(y)
-        if n + m > len(self._x):
-            cap = max(2 * len(self._x), n + m)
-            x = np.empty((cap, y.shape[1]))
-            x[:n] = self._x[:n]
+        if n + m > len(self._g):
+            cap = max(n + m, len(self._g) + len(self._g) // 4)
             g = np.empty((cap, cap))
             g[:n, :n] = self._g[:n, :n]
-            self._x, self._g = x, g
-        self._x[n:n + m] = y
-        cross = self._x[:n + m] @ y.T                     # (n + m, m)
-        self._g[:n + m, n:n + m] = cross
-        self._g[n:n + m, :n + m] = cross.T
+            self._g = g
+        self._blocks.append(y)
+        y64 = y.astype(np.float64)
+        # cross products (n + m, m) with the stored rows, a block at a time in float64
+        i = 0
+        for b in self._blocks:
+            for j in range(0, len(b), self._BLOCK):
+                part = np.asarray(b[j:j + self._BLOCK], np.float64) @ y64.T
+                self._g[i:i + len(part), n:n + m] = part
+                self._g[n:n + m, i:i + len(part)] = part.T
+                i += len(part)
         self.n = n + m
 
     @property
     def rows(self) -> np.ndarray:
-        return self._x[:self.n]
+        """(n, D) float64 copy of the set (for inspection; the algorithm never needs it)."""
+        return np.concatenate(self._blocks).astype(np.float64) + self.offset
 
     def pca(self, variance: float = 0.999, max_components: int | None = None) -> Basis:
-        return _basis_from_gram(self.rows, self._g[:self.n, :self.n], variance, max_components)
+        return _basis_from_gram(self._blocks, self._g[:self.n, :self.n], variance, max_components,
+                                offset=self.offset)
 
 
 def fit_errors(basis: Basis, shapes: np.ndarray) -> np.ndarray:
@@ -156,10 +195,14 @@ def construct(initial: np.ndarray, models: Models, n_models: int, mirror_of: Cal
     result = Result(basis=model_set.pca(variance, max_components))
     for outer in range(n_outer):
         test = order[outer * test_size:(outer + 1) * test_size]
+        # generated once per test set, not once per inner pass (float32: 80 MB at n = 1000)
+        test_shapes = np.concatenate([models(test[i:i + batch]).astype(np.float32)
+                                      for i in range(0, len(test), batch)])
         for inner in range(max_inner):
             size = model_set.n
             basis = model_set.pca(variance, max_components)
-            err = batched_errors(basis, models, test, batch)
+            err = np.concatenate([fit_errors(basis, test_shapes[i:i + batch])
+                                  for i in range(0, len(test), batch)])
             worst = np.argsort(err)[::-1][:add]
             picked = [int(i) for i in test[worst]]
             xi = float(np.median(err[worst]))

@@ -88,15 +88,12 @@ def detect_all(cap: Capture, settings: Settings, landmarks_file: Path | None, vi
             _W["det"].close()
             _W.clear()
         return res, scheme, info
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
+    from ..parallel import process_pool
     bounds = np.linspace(0, n, workers + 1).round().astype(int)
     chunks = [list(range(bounds[k], bounds[k + 1])) for k in range(workers)]
     if not video:  # stills: interleave so that work is even
         chunks = [list(range(k, n, workers)) for k in range(workers)]
-    method = "fork" if "fork" in mp.get_all_start_methods() else "spawn"
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context(method), initializer=_worker_init,
-                             initargs=args) as pool:
+    with process_pool(workers, _worker_init, args) as pool:
         res = [r for chunk in pool.map(_detect_chunk, chunks) for r in chunk]
     return sorted(res, key=lambda r: r[0]), scheme, info
 

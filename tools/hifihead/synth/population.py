@@ -206,15 +206,18 @@ def _subject_entry(index: int, params: dict[str, Any]) -> dict[str, Any]:
 class RunSummary:
     written: int
     skipped: int
-    missing: int           # subjects of 0..n-1 still absent after this run
+    missing: int           # subjects of 0..n-1 still absent after this run (-1: not checked)
     dataset_json: Path | None
 
 
 def generate(model_dir: Path, out: Path, n: int, seed: int = 0, resolution: int = 2048,
              first: int = 0, count: int | None = None,
-             progress: Callable[[Iterable[int], str, int], Iterator[int]] | None = None) -> RunSummary:
+             progress: Callable[[Iterable[int], str, int], Iterator[int]] | None = None,
+             index: bool = True) -> RunSummary:
     """Generate subjects first .. first + count - 1 (default: all n) of the population into
-    ``out``, skipping finished ones, and write dataset.json when all n are there."""
+    ``out``, skipping finished ones, and write dataset.json when all n are there (unless
+    ``index`` is false: a workflow's shard jobs leave the index to one job of its own, so
+    no job's output appears as a side effect of another)."""
     model_dir, out = Path(model_dir), Path(out)
     if n < 1:
         raise InputError(None, f"the population size n must be at least 1 (got {n})")
@@ -253,6 +256,8 @@ def generate(model_dir: Path, out: Path, n: int, seed: int = 0, resolution: int 
         written += 1
         del subject
 
+    if not index:
+        return RunSummary(written, skipped, -1, None)
     entries, missing = [], 0
     for i in range(n):
         params = _existing(subject_dir(out, i), identity)

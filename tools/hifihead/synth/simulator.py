@@ -263,11 +263,9 @@ def simulate(head: SimHead, cfg: SimConfig, workers: int = 1) -> Iterator[dict[s
         for i in range(n):
             yield render_frame(head, cfg, plan, i)
         return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
-    # fork: workers inherit the head's arrays instead of unpickling copies
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork"), initializer=_worker_init,
-                             initargs=(head, cfg, plan)) as pool:
+    from ..parallel import process_pool
+    # fork where safe: workers inherit the head's arrays instead of unpickling copies
+    with process_pool(workers, _worker_init, (head, cfg, plan)) as pool:
         yield from pool.map(_worker_frame, range(n), chunksize=4)
 
 

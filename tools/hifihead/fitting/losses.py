@@ -1,0 +1,44 @@
+"""Loss terms of the RGB-D optimisation (paper Eq. 2), each a plain function over tensors.
+
+Units (so that weights mean something): colour in linear RGB [0, 1], depth in millimetres,
+landmarks in pixels of a 300-pixel crop, coefficients in standard deviations.
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def photometric(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """l2,1 photometric loss: weighted mean over pixels of the per-pixel L2 norm of the colour
+    residual. rendered, observed: (M, 3); weight: (M,) (0 outside the mask)."""
+    r = (rendered - observed).square().sum(-1).add(1e-12).sqrt()
+    return (r * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def truncated_depth(rendered_m: torch.Tensor, observed_m: torch.Tensor, weight: torch.Tensor,
+                    clip_mm2: torch.Tensor) -> torch.Tensor:
+    """Truncated squared depth error: mean over valid pixels of min((dz in mm)^2, clip).
+
+    rendered_m, observed_m: (M,) metres; weight: (M,) 0 where the input has no depth or the
+    pixel is outside the face; clip_mm2: (M,) per-pixel (per-view) clip. Beyond the clip a
+    pixel contributes a constant (no gradient): holes, hair and background do not pull.
+    """
+    e = ((rendered_m - observed_m) * 1e3).square()
+    return (torch.minimum(e, clip_mm2) * weight).sum() / weight.sum().clamp_min(1.0)
+
+
+def landmarks(projected: torch.Tensor, detected: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """Weighted mean squared 2D landmark distance: sum_j w_j |f_j - p_j|^2 / sum_j w_j.
+    projected, detected: (L, 2) pixels (in 300-pixel crop units); weight (L,)."""
+    return ((projected - detected).square().sum(-1) * weight).sum() / weight.sum().clamp_min(1e-12)
+
+
+def identity(embed_render: torch.Tensor, embed_input: torch.Tensor) -> torch.Tensor:
+    """||psi(I) - psi(R)||^2 of L2-normalised embeddings (B, D) = 2 (1 - cos), averaged."""
+    return (embed_render - embed_input).square().sum(-1).mean()
+
+
+def ridge(coeffs: torch.Tensor) -> torch.Tensor:
+    """Squared norm of coefficients in units of one standard deviation (Gaussian prior)."""
+    return coeffs.square().sum()

@@ -1,0 +1,156 @@
+"""What the optimize stage writes: meshes, albedo, renders, overlays, loss curves, optimize.json."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .. import artefacts
+from ..color import srgb_encode
+
+FORMAT = "hifihead.optimize/1"
+
+
+def resample_albedo(alb, n: int, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """An AlbedoModel's mean (3, r, r) and first n modes (n, 3, r, r) at ``resolution``
+    (area-averaged; the optimisation samples the map bilinearly at about a texel per pixel)."""
+    def rs(m):
+        m = np.asarray(m, np.float32)
+        if m.shape[0] != resolution:
+            m = cv2.resize(m, (resolution, resolution), interpolation=cv2.INTER_AREA)
+        return m.transpose(2, 0, 1)
+
+    mean = rs(alb.mean)
+    basis = np.stack([rs(alb.basis[k]) for k in range(n)]) if n else np.zeros((0, 3, resolution, resolution), np.float32)
+    return mean, basis
+
+
+def init_texture(init_dir: Path, idoc: dict, resolution: int) -> np.ndarray | None:
+    """fit-init's blended texture (3, r, r) (linear RGB), used as a fixed albedo when there is
+    no albedo model (it carries fit-init's lighting; the per-view SH absorbs the difference)."""
+    name = (idoc.get("files") or {}).get("texture", "texture.exr")
+    path = init_dir / name
+    if not path.is_file():
+        return None
+    tex = np.asarray(artefacts.read_exr(path), np.float32)
+    if tex.ndim != 3 or tex.shape[2] < 3:
+        return None
+    tex = tex[..., :3]
+    if tex.shape[0] != resolution:
+        tex = cv2.resize(tex, (resolution, resolution), interpolation=cv2.INTER_AREA)
+    return tex.transpose(2, 0, 1)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _png(linear: np.ndarray) -> np.ndarray:
+    return np.round(srgb_encode(np.clip(linear, 0, 1)) * 255).astype(np.uint8)
+
+
+def _dots(img: np.ndarray, pts: np.ndarray, colour: tuple[int, int, int], r: int = 1) -> None:
+    for x, y in pts[np.isfinite(pts).all(1)]:
+        cv2.circle(img, (int(round(x)), int(round(y))), r, colour, -1, lineType=cv2.LINE_AA)
+
+
+def plot_losses(history: dict[str, list[float]], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    keys = [k for k, v in history.items() if np.isfinite(v).any() and np.nanmax(np.abs(v)) > 0]
+    n = max(1, len(keys))
+    cols = min(4, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
+    for ax, k in zip(axes.ravel(), keys):
+        ax.plot(history[k])
+        ax.set_title(k, fontsize=9)
+        ax.set_xlabel("iteration", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes.ravel()[len(keys):]:
+        ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_dir, vdoc, idoc, model, alb, pb, res,
+          s, t0: float) -> dict:
+    p = res.params
+    ident = p.identity.detach().cpu().numpy().astype(np.float64)
+    V = model.shape(ident)                                           # neutral face, model coordinates
+    names = [v.group for v in pb.views]
+    front = names.index("front") if "front" in names else 0
+    Tf = res.poses[front]
+    if alb is not None:
+        coeffs = p.albedo.detach().cpu().numpy()
+        albedo_map = alb.albedo(coeffs)
+    else:
+        coeffs = None
+        albedo_map = None
+        tex = init_texture(init_dir, idoc, int((idoc.get("texture") or {}).get("resolution", 512)))
+        if tex is not None:
+            albedo_map = tex.transpose(1, 2, 0)
+    with artefacts.atomic_dir(out) as tmp:
+        artefacts.write_ply(tmp / "mesh.ply", V, model.triangles)
+        artefacts.write_ply(tmp / "mesh_front.ply", V @ Tf[:3, :3].T + Tf[:3, 3], model.triangles)
+        artefacts.write_json(tmp / "mesh_front.json", {"reference_frame": int(pb.views[front].frame), "camera": "upright"})
+        if albedo_map is not None:
+            artefacts.write_exr(tmp / "albedo.exr", albedo_map)
+            artefacts.write_image(tmp / "albedo.png", _png(albedo_map))
+        (tmp / "renders").mkdir()
+        (tmp / "overlays").mkdir()
+        rgb = res.renders.rgb.detach().cpu().numpy()
+        mask = res.renders.mask.cpu().numpy()
+        for b, v in enumerate(pb.views):
+            r8 = _png(rgb[b])
+            artefacts.write_image(tmp / "renders" / f"{v.group}.png", r8)
+            inp = np.round(v.srgb * 255).astype(np.uint8)
+            ov = np.where(mask[b][..., None], (0.5 * inp + 0.5 * r8).astype(np.uint8), inp)
+            ov = np.ascontiguousarray(ov)
+            used = res.lm_weight[b] > 0
+            det = pb.lm_obs[b].cpu().numpy() * (pb.size / 300.0)
+            _dots(ov, det[used], (0, 255, 0))
+            _dots(ov, res.projected[b][used], (255, 0, 0))
+            artefacts.write_image(tmp / "overlays" / f"{v.group}.png", ov)
+        history = {k: [_finite(x) for x in v] for k, v in res.history.items()}
+        artefacts.write_json(tmp / "losses.json", {"iterations": s.iterations, "weights": s.to_dict()["weights"],
+                                                   "history": history})
+        plot_losses(res.history, tmp / "losses.png")
+        res.timings["total_s"] = time.perf_counter() - t0
+        sh = p.sh.detach().cpu().numpy()
+        expr = p.expression.detach().cpu().numpy()
+        doc = {
+            "views": str(views_dir), "fit_init": str(init_dir), "model": str(model_dir),
+            "albedo_model": None if albedo_dir is None else str(albedo_dir),
+            "settings": s.to_dict(),
+            "reference": {"group": names[front], "frame": int(pb.views[front].frame), "camera": "upright"},
+            "shape": {"n_components": int(len(ident)), "identity": ident},
+            "albedo": None if coeffs is None else {"n_components": int(len(coeffs)), "coefficients": coeffs},
+            "views_used": [
+                {"group": v.group, "frame": int(v.frame), "model_to_camera": res.poses[b].reshape(-1),
+                 "fit_init_model_to_camera": v.pose.reshape(-1),
+                 "sh": sh[b].T.reshape(-1), "expressions": dict(zip(s.expressions, expr[b].tolist())),
+                 "crop": {"size": v.size, "box": list(v.box), "intrinsics": v.intrinsics.tolist()},
+                 "pixels": {"rendered": int(mask[b].sum()), "photo": int(v.photo_mask.sum()),
+                            "depth": int(((v.depth > 0) & v.face_mask).sum())}}
+                for b, v in enumerate(pb.views)],
+            "sh_layout": "per view 27 values: 9 irradiance-basis coefficients (H_0 = 1 is unit ambient) for R, then G, then B",
+            "final_losses": {k: _finite(v) for k, v in res.final.items()},
+            "identity_cosine": res.identity_cosine,
+            "timings": res.timings,
+            "notes": res.notes,
+            "files": {"mesh": "mesh.ply", "mesh_front": "mesh_front.ply",
+                      "albedo": None if albedo_map is None else "albedo.exr",
+                      "renders": {n: f"renders/{n}.png" for n in names},
+                      "overlays": {n: f"overlays/{n}.png" for n in names},
+                      "losses": "losses.json", "losses_plot": "losses.png"},
+        }
+        artefacts.write_json(tmp / "optimize.json", doc, FORMAT)
+    return artefacts.read_json(out / "optimize.json")
+

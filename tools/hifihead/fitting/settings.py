@@ -1,0 +1,156 @@
+"""Settings of the optimize stage: one dataclass with the defaults, filled from the
+``optimize:`` section of a YAML config and ``KEY=VALUE`` overrides with dotted keys."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+import yaml
+
+
+@dataclass
+class Weights:
+    """Loss weights (0 switches a term off). Units: see ``fitting.losses``."""
+
+    rgb: float = 20.0            # l2,1 linear-RGB residual, mean over photo-mask pixels
+    depth: float = 1.0           # truncated squared mm, mean over valid face pixels
+    identity: float = 0.5        # ||psi(I) - psi(R)||^2 = 2 (1 - cos) of the front view
+    landmarks: float = 0.02      # weighted mean squared px (300-px crop)
+    shape_reg: float = 0.001     # ||identity coefficients||^2 (one std per mode)
+    albedo_reg: float = 0.001    # ||albedo coefficients||^2
+    expression_reg: float = 0.1  # ||expression weights||^2 (when expressions are on)
+
+
+@dataclass
+class Settings:
+    iterations: int = 150
+    lr: float = 0.05                     # Adam, coefficients (paper)
+    lr_decay: float = 0.9                # x this every lr_decay_every steps (paper)
+    lr_decay_every: int = 10
+    rotation_lr: float = 0.001           # rad per step
+    translation_lr: float = 0.0003       # metres per step
+    sh_lr: float = 0.02
+    grad_clip: float = 1.0               # element-wise, as the reference code
+    crop_size: int = 300                 # loss resolution (paper: 300)
+    crop_scale: float = 1.35             # crop side / landmark box side
+    views: list[str] | None = None       # groups to use (None = all present)
+    weights: Weights = field(default_factory=Weights)
+    depth_mask_grow: float = 0.04        # depth loss: face oval dilated by this x crop size (the
+                                         # oval runs inside the jaw outline; 0.08 hurt the nose)
+    depth_clip_mm2: dict[str, float] = field(default_factory=lambda: {"default": 16.0, "up": 4.0})
+    landmark_inner_weight: float = 50.0  # eyes, nose, mouth (paper); others 1
+    mediapipe_weight: float = 0.5        # dense MediaPipe points relative to the 68
+    mediapipe_max_spread_mm: float = 4.0 # table points less consistent than this are left out
+    contour_weight: float = 1.0
+    contour_gate: float = 0.08           # fraction of the crop size
+    refresh_every: int = 10              # contour re-match and landmark visibility
+    identity_every: int = 30             # identity gradient recomputed every k steps, reused between
+    identity_network: str = "sface"
+    report_identity: bool = True         # cosine input vs render in optimize.json even without the loss
+    expressions: list[str] = field(default_factory=list)   # e.g. [jawOpen, mouthSmile_L, mouthSmile_R]
+    shape_components: int | None = None  # None = all of the package's modes
+    albedo_components: int | None = None
+    albedo_resolution: int = 256         # albedo map size during the optimisation
+    device: str = "auto"                 # auto | cpu | cuda
+    threads: int = 1                     # torch CPU threads (0 = torch's default; on a shared 2-core
+                                         # machine 2 OpenMP threads ran 2-5x slower than 1)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _coerce(value: Any, default: Any, key: str) -> Any:
+    if isinstance(default, bool):
+        if isinstance(value, bool):
+            return value
+        raise ValueError(f"{key}: expected true/false, got {value!r}")
+    if isinstance(default, int) and not isinstance(default, bool):
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        raise ValueError(f"{key}: expected an integer, got {value!r}")
+    if isinstance(default, float):
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ValueError(f"{key}: expected a number, got {value!r}")
+    if isinstance(default, str):
+        if isinstance(value, str):
+            return value
+        raise ValueError(f"{key}: expected a string, got {value!r}")
+    return value
+
+
+_NULLABLE_INT = {"shape_components", "albedo_components"}
+
+
+def _apply(obj: Any, data: dict, prefix: str = "") -> None:
+    names = {f.name: f for f in dataclasses.fields(obj)}
+    for k, v in data.items():
+        key = f"{prefix}{k}"
+        if k not in names:
+            raise ValueError(f"unknown setting {key!r}")
+        cur = getattr(obj, k)
+        if dataclasses.is_dataclass(cur):
+            if not isinstance(v, dict):
+                raise ValueError(f"{key}: expected a mapping")
+            _apply(cur, v, key + ".")
+        elif k == "views" or k == "expressions":
+            if v is None and k == "views":
+                setattr(obj, k, None)
+            elif isinstance(v, str):
+                setattr(obj, k, [s.strip() for s in v.split(",") if s.strip()])
+            elif isinstance(v, list) and all(isinstance(s, str) for s in v):
+                setattr(obj, k, list(v))
+            else:
+                raise ValueError(f"{key}: expected a list of names or a comma-separated string")
+        elif k == "depth_clip_mm2":
+            if isinstance(v, (int, float)):
+                v = {"default": float(v)}
+            if not isinstance(v, dict) or not all(isinstance(x, (int, float)) and x > 0 for x in v.values()):
+                raise ValueError(f"{key}: expected group -> positive number")
+            setattr(obj, k, {**cur, **{str(g): float(x) for g, x in v.items()}})
+        elif k in _NULLABLE_INT:
+            setattr(obj, k, None if v is None else _coerce(v, 0, key))
+        else:
+            setattr(obj, k, _coerce(v, cur, key))
+
+
+def _nest(dotted: dict[str, Any]) -> dict:
+    out: dict = {}
+    for key, v in dotted.items():
+        parts = key.split(".")
+        d = out
+        for p in parts[:-1]:
+            d = d.setdefault(p, {})
+            if not isinstance(d, dict):
+                raise ValueError(f"{key}: {p} is not a mapping")
+        d[parts[-1]] = v
+    return out
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """['weights.identity=0', 'views=front'] -> nested dict (values parsed as YAML scalars)."""
+    flat = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"expected KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        flat[k.strip()] = yaml.safe_load(v) if v.strip() else None
+    return _nest(flat)
+
+
+def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
+    """Defaults, then the ``optimize:`` mapping ``config``, then ``overrides``; validated."""
+    s = Settings()
+    for d in (config or {}), (overrides or {}):
+        _apply(s, d)
+    if s.iterations < 0 or s.crop_size < 32 or s.refresh_every < 1 or s.identity_every < 1 or s.lr_decay_every < 1:
+        raise ValueError("iterations >= 0, crop_size >= 32, refresh_every, identity_every, lr_decay_every >= 1")
+    if any(getattr(s.weights, f.name) < 0 for f in dataclasses.fields(s.weights)):
+        raise ValueError("weights must be >= 0")
+    if s.device not in ("auto", "cpu", "cuda"):
+        raise ValueError(f"device: expected auto, cpu or cuda, got {s.device!r}")
+    return s

@@ -1,0 +1,109 @@
+"""``hifihead optimize``: multiview RGB-D optimisation of the morphable model (paper Sec. 4.3).
+
+Inputs: a select-frames folder (views.json) and a fit-init folder (fit-init.json: the
+starting identity, albedo coefficients and per-view poses). Output folder (written
+atomically)::
+
+    DIR/
+      optimize.json       schema data_schema/optimize.v1.schema.json (format hifihead.optimize/1):
+                          settings used, identity and albedo coefficients, per-view 4x4 row-major
+                          model -> upright camera poses and 27 SH values, the reference (front)
+                          frame, final losses, SFace cosine input-vs-render (init and final),
+                          timings, notes (e.g. views requested but missing)
+      mesh.ply            the fitted neutral face, model coordinates, metres
+      mesh_front.ply      the same in the front view's upright camera frame (for 'hifihead score
+                          geometry'; sidecar mesh_front.json names the frame)
+      albedo.exr/.png     the fitted albedo of UV tile 0 (linear RGB; PNG sRGB preview); without
+                          an albedo model, fit-init's blended texture (held fixed)
+      renders/<group>.png the fitted model rendered into each view's 300x300 face crop
+      overlays/<group>.png render blended over the crop; green = detected landmarks, red = model
+      losses.json/.png    every loss term per iteration (unweighted) and the weighted total
+
+Settings: the code's defaults (hifihead/fitting/settings.py), then the ``optimize:`` section
+of --config, then each --set KEY=VALUE (dotted keys, YAML values), e.g.
+``--set weights.identity=0 --set views=front --set iterations=50``.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+
+@click.command("optimize")
+@click.argument("views", type=click.Path(path_type=Path))
+@click.argument("init", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder to write (replaced if present).")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Morphable-model package (the ICT import, or the augmented basis from build-3dmm).")
+@click.option("--albedo", "albedo_dir", type=click.Path(path_type=Path), default=None,
+              help="Albedo model package ('hifihead model build-albedo'); without it the albedo is fit-init's "
+                   "texture, held fixed.")
+@click.option("--config", "config_file", type=click.Path(path_type=Path), default=None,
+              help="YAML file whose 'optimize:' section overrides the defaults.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override one setting (dotted key, YAML value); repeatable.")
+@click.option("--quiet", is_flag=True, help="No per-iteration progress on stderr.")
+def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Path | None, config_file: Path | None,
+             overrides: tuple[str, ...], quiet: bool) -> None:
+    """Fit identity, albedo, per-view lighting and poses to the views in VIEWS (a select-frames
+    folder), starting from INIT (a fit-init folder): the paper's RGB, depth, identity and
+    landmark losses with shape/albedo regularisation, rendered by a differentiable deferred
+    renderer (CPU; CUDA when available), Adam with lr 0.05 x 0.9 every 10 steps.
+
+    Settings: the defaults (hifihead/fitting/settings.py), then the 'optimize:' section of
+    --config, then each --set (e.g. --set weights.identity=0 --set views=front --set
+    iterations=50). Output folder DIR (written atomically):
+
+    \b
+      optimize.json        settings, identity/albedo coefficients, per-view 4x4 poses
+                           (model -> upright camera, row-major) and 27 SH values, the
+                           reference frame, final losses, SFace cosine input vs render,
+                           timings, notes (schema data_schema/optimize.v1.schema.json)
+      mesh.ply             fitted neutral face, model coordinates, metres
+      mesh_front.ply/.json the same in the front view's upright camera (score geometry)
+      albedo.exr/.png      fitted albedo of UV tile 0 (linear; PNG sRGB)
+      renders/GROUP.png    the fit rendered into each view's face crop
+      overlays/GROUP.png   render over the crop; green detected, red model landmarks
+      losses.json/.png     every loss term per iteration and the weighted total
+    """
+    import yaml
+
+    from ..errors import InputError
+    from ..fitting import optimize as opt
+    from ..fitting import settings as S
+
+    cfg = {}
+    if config_file is not None:
+        try:
+            doc = yaml.safe_load(config_file.read_text()) or {}
+        except FileNotFoundError:
+            raise InputError(config_file, "file not found") from None
+        except yaml.YAMLError as e:
+            raise InputError(config_file, f"not valid YAML ({e})") from None
+        if not isinstance(doc, dict):
+            raise InputError(config_file, "expected a mapping")
+        cfg = dict(doc.get("optimize") or {})
+        cfg.pop("model", None)     # the workflow's choice of basis; here that is --model
+    try:
+        settings = S.make(cfg, S.parse_overrides(list(overrides)))
+    except ValueError as e:
+        raise click.BadParameter(str(e), param_hint="--config/--set") from None
+
+    def progress(it, history):
+        if not quiet and (it % 10 == 0):
+            parts = ", ".join(f"{k} {history[k][-1]:.4g}" for k in ("total", "depth", "rgb", "landmarks", "identity")
+                              if history[k] and history[k][-1] == history[k][-1])
+            print(f"iteration {it}: {parts}", file=sys.stderr, flush=True)
+
+    doc = opt.run(views, init, out, model_dir, albedo_dir, settings, progress=progress)
+    fl = doc["final_losses"]
+    cos = doc["identity_cosine"]
+    cos_s = "n/a" if cos["final"] is None else f"{cos['init']:.3f} -> {cos['final']:.3f}"
+    depth = "n/a" if fl.get("depth") is None else f"{fl['depth']:.3g}"
+    click.echo(f"wrote {out / 'optimize.json'}: {len(doc['views_used'])} views, depth loss {depth} mm^2, "
+               f"identity cosine {cos_s}; {doc['timings']['total_s']:.1f} s")
+    for n in doc.get("notes", []):
+        click.echo(f"note: {n}", err=True)
