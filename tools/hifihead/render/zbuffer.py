@@ -11,28 +11,13 @@ once, tested with edge functions, and the nearest candidate per pixel wins.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 
-
-@dataclass
-class Raster:
-    """triangle (H, W) int64 (-1 = empty); bary (H, W, 3) float32 weights of the triangle's
-    corners (perspective-correct when depths were given; 0 where empty); depth (H, W)
-    float32 (0 where empty; all 0 without depths)."""
-
-    triangle: np.ndarray
-    bary: np.ndarray
-    depth: np.ndarray
-
-    @property
-    def mask(self) -> np.ndarray:
-        return self.triangle >= 0
+from .fragments import Fragments
 
 
 def rasterize(xy: np.ndarray, triangles: np.ndarray, width: int, height: int,
-              depth: np.ndarray | None = None, max_candidates: int = 40_000_000) -> Raster:
+              depth: np.ndarray | None = None, max_candidates: int = 40_000_000) -> Fragments:
     """Rasterise triangles given by 2D vertex positions.
 
     xy: (N, 2) pixel coordinates; triangles: (F, 3) vertex ids; depth: optional (N,) positive
@@ -61,7 +46,7 @@ def rasterize(xy: np.ndarray, triangles: np.ndarray, width: int, height: int,
     if total > max_candidates:
         raise ValueError(f"rasterize: {total} candidate pixels (triangles far larger than pixels?)")
     if total == 0:
-        return Raster(out_tri.reshape(shape), out_bary.reshape(*shape, 3), out_depth.reshape(shape))
+        return Fragments(out_tri.reshape(shape), out_bary.reshape(*shape, 3), out_depth.reshape(shape))
 
     # per triangle: the three edge functions as planes in (x, y), relative to the box corner
     # (small numbers keep float32 exact enough): l_k = e[k, 0] dx + e[k, 1] dy + e[k, 2]
@@ -107,4 +92,4 @@ def rasterize(xy: np.ndarray, triangles: np.ndarray, width: int, height: int,
     out_depth[pix] = zc[win]
     out_tri[pix] = ids[t]
     out_bary[pix] = lam[win]
-    return Raster(out_tri.reshape(shape), out_bary.reshape(*shape, 3), out_depth.reshape(shape))
+    return Fragments(out_tri.reshape(shape), out_bary.reshape(*shape, 3), out_depth.reshape(shape))
