@@ -49,7 +49,19 @@ def fit_init(views: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
     landmarks, alternating with the per-view rigid poses; eyes, nose and mouth weigh more and
     the jaw contour slides along the model's jaw line. Texture: each view unwrapped into UV,
     blended with landmark-derived masks by Laplacian pyramid blending; albedo coefficients by
-    ridge regression to the blend.
+    ridge regression to the blend. Output folder DIR (written atomically):
+
+    \b
+      fit-init.json        identity coefficients, per-view 4x4 poses (model -> upright camera,
+                           row-major), landmark residuals, albedo coefficients, coverage,
+                           timings (schema data_schema/fit-init.v1.schema.json)
+      mesh.ply             initial shape, model coordinates, metres
+      mesh_front.ply/.json the same in the front view's upright camera (score geometry)
+      texture.exr/.png     blended UV texture of tile 0 (linear; PNG sRGB)
+      coverage.png         texels seen by some view
+      masks/GROUP.png      per-view blend masks in UV
+      partial/GROUP.png    per-view partial textures
+      albedo_init.exr/.png albedo model fitted to the blend (with --albedo)
     """
     from ..fitting import init_pipeline
 
