@@ -40,7 +40,7 @@ albedo:
 # hifihead/fitting/settings.py (defaults shown; any may be left out). Units of the weights:
 # linear RGB, mm^2 of depth, px^2 of a 300-px crop, coefficients in std.
 optimize:
-  model: models/ict
+  model: models/ict        # shape basis of fit-init and optimize (or build_3dmm.out, e.g. models/augmented)
   iterations: 150
   lr: 0.05                 # Adam, x lr_decay every lr_decay_every steps (paper)
   crop_size: 300

@@ -5,7 +5,7 @@
 rule fit_init:
     input:
         views=rules.select_frames.output.views,
-        model=MODEL_DIR,
+        model=FIT_MODEL,
         albedo=ALBEDO_DIR,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/fit-init"),

@@ -7,7 +7,6 @@ import json
 import shlex
 
 OPT = config.get("optimize", {}) or {}
-OPTIMIZE_MODEL = OPT.get("model") or MODEL_DIR
 
 
 def _optimize_sets(d, prefix=""):
@@ -27,7 +26,7 @@ rule optimize:
     input:
         views=rules.select_frames.output.views,
         init=rules.fit_init.output.fit,
-        model=OPTIMIZE_MODEL,
+        model=FIT_MODEL,
         albedo=ALBEDO_DIR,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/optimize"),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -294,6 +295,14 @@ def test_cli_end_to_end(ict_model_dir, scene, tmp_path, run_cli):
     assert r.exit_code == 2 and "views.json" in r.output
     r = run_cli("optimize", root / "views", root / "init", "--out", tmp_path / "out3", "--set", "weights.bogus=1")
     assert r.exit_code == 2
+    # coefficients fitted in another basis are refused, not silently reinterpreted
+    other = tmp_path / "init_other"
+    shutil.copytree(root / "init", other)
+    idoc = json.loads((other / "fit-init.json").read_text())
+    idoc["shape"]["basis"] = "some-other-basis"
+    artefacts.write_json(other / "fit-init.json", idoc, "hifihead.fit-init/1")
+    r = run_cli("optimize", root / "views", other, "--out", tmp_path / "out4", "--model", ict_model_dir, "--quiet")
+    assert r.exit_code == 2 and "some-other-basis" in r.output and not (tmp_path / "out4").exists()
 
 
 def test_albedo_model_coefficients_are_fitted(ict_model, ict_model_dir, scene, tmp_path):

@@ -145,7 +145,7 @@ def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
         result = {
             "views": str(views_dir), "model": str(model_dir),
             "albedo_model": None if albedo_dir is None else str(albedo_dir),
-            "shape": {"n_components": int(len(fit.coeffs)), "identity": fit.coeffs, "reg": shape_reg,
+            "shape": {"basis": model.manifest.get("name", ""), "n_components": int(len(fit.coeffs)), "identity": fit.coeffs, "reg": shape_reg,
                       "iterations": iterations, "cost": fit.history},
             "albedo": None if coeffs_alb is None else {"n_components": int(len(coeffs_alb)), "coefficients": coeffs_alb,
                                                        "reg": albedo_reg},

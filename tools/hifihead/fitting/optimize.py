@@ -570,6 +570,11 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
         raise InputError(Path("settings: device"), str(e)) from None
     vdoc, idoc, views, notes = load_inputs(Path(views_dir), Path(init_dir), s)
     model = package.load(model_dir)
+    basis = idoc["shape"].get("basis")
+    if basis and basis != model.manifest.get("name"):
+        raise InputError(Path(init_dir) / "fit-init.json",
+                         f"its identity coefficients are for the basis {basis!r}, not {model.manifest.get('name')!r} "
+                         f"({model_dir}): run fit-init with the same --model")
     K = model.identity.shape[0] if s.shape_components is None else min(s.shape_components, model.identity.shape[0])
     identity0 = _fit_vector(idoc["shape"]["identity"], K)
 
