@@ -25,6 +25,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", default="results/demo/views")
     ap.add_argument("--model", default="models/ict")
+    ap.add_argument("--albedo", default="", help="albedo model package (the workflow passes models/albedo)")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--hifihead", default=str(Path(sys.executable).with_name("hifihead")),
                     help="the hifihead executable to time")
@@ -36,7 +37,8 @@ def main() -> None:
         for _ in range(args.runs):
             r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t = time.perf_counter()
-            p = subprocess.run([args.hifihead, "fit-init", args.views, "--out", str(out), "--model", args.model],
+            extra = ["--albedo", args.albedo] if args.albedo else []
+            p = subprocess.run([args.hifihead, "fit-init", args.views, "--out", str(out), "--model", args.model, *extra],
                                capture_output=True, text=True, env=os.environ.copy())
             wall = time.perf_counter() - t
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
