@@ -44,8 +44,9 @@ optimize:
   iterations: 150
   lr: 0.05                 # Adam, x lr_decay every lr_decay_every steps (paper)
   crop_size: 300
-  weights: {rgb: 20.0, depth: 1.0, identity: 0.5, landmarks: 0.02, shape_reg: 0.001, albedo_reg: 0.001}
+  weights: {rgb: 20.0, depth: 3.0, identity: 0.5, landmarks: 0.02, shape_reg: 0.001, albedo_reg: 0.001}
   depth_clip_mm2: {default: 16.0, up: 4.0}   # truncation of the squared depth error (reference code)
+  depth_norm: l1           # l1: robust |dz| truncated at sqrt(clip); l2: the paper's squared error
   depth_mask_grow: 0.04    # depth loss over the face oval dilated by this x crop size (reaches the jaw)
   identity_every: 30       # identity-network gradient refreshed every k steps, reused between
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)

@@ -401,7 +401,8 @@ def _losses(pb: Problem, p: Params, s: Settings, texture, contour: Contour, lm_w
             if need_render:
                 r = D.Render(frags.scatter(col), frags.scatter(frags.depth[:, None])[..., 0], frags.mask(), frags)
         if W.depth > 0 or need_render:
-            terms["depth"] = Lo.truncated_depth(frags.depth, pb.obs_depth[flat], pb.w_depth[flat], pb.clip[flat])
+            terms["depth"] = Lo.truncated_depth(frags.depth, pb.obs_depth[flat], pb.w_depth[flat], pb.clip[flat],
+                                                s.depth_norm)
     # landmarks (fixed + contour), in 300-px crop units
     X = (Vc[:, pb.lm_idx] * pb.lm_bary[None, ..., None]).sum(2)
     proj = project(X, pb.intr) * (300.0 / pb.size)

@@ -102,8 +102,9 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     fl = doc["final_losses"]
     cos = doc["identity_cosine"]
     cos_s = "n/a" if cos["final"] is None else f"{cos['init']:.3f} -> {cos['final']:.3f}"
-    depth = "n/a" if fl.get("depth") is None else f"{fl['depth']:.3g}"
-    click.echo(f"wrote {out / 'optimize.json'}: {len(doc['views_used'])} views, depth loss {depth} mm^2, "
+    unit = "mm" if settings.depth_norm == "l1" else "mm^2"
+    depth = "n/a" if fl.get("depth") is None else f"{fl['depth']:.3g} {unit}"
+    click.echo(f"wrote {out / 'optimize.json'}: {len(doc['views_used'])} views, depth loss {depth}, "
                f"identity cosine {cos_s}; {doc['timings']['total_s']:.1f} s")
     for n in doc.get("notes", []):
         click.echo(f"note: {n}", err=True)
