@@ -38,7 +38,6 @@ from .. import artefacts
 from ..errors import InputError
 from ..model import package
 from ..render import deferred as D
-from ..synth.face_uv import face_triangles
 from . import crops as C
 from . import landmarks as LM
 from . import losses as Lo
@@ -153,7 +152,7 @@ def _landmark_model_points(model: package.MorphableModel, s: Settings):
 
 def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, device: torch.device,
           n_components: int) -> Problem:
-    ft = face_triangles(model)
+    ft = model.face_triangles()
     tris_full = np.asarray(model.triangles)[ft]
     lm_idx, lm_bary, lm_w0, lm_src = _landmark_model_points(model, s)
     jaw = np.concatenate(LM.jaw_polyline(model.vertex_sets))
