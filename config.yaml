@@ -49,6 +49,9 @@ optimize:
   depth_norm: l1           # l1: robust |dz| truncated at sqrt(clip); l2: the paper's squared error
   depth_mask_grow: 0.04    # depth loss over the face oval dilated by this x crop size (reaches the jaw)
   identity_every: 30       # identity-network gradient refreshed every k steps, reused between
+  refine:                  # after Adam: robust Gauss-Newton of identity + rigid to the fused depth
+    iterations: 10         # 0 switches it off
+    feature_weight: 3.0    # nose, mouth and eye regions count this much
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)
 
 # build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.

@@ -6,7 +6,8 @@ Defaults: the demo's select-frames and fit-init folders (results/demo/views,
 results/demo/fit-init), the default settings (4 views, 300x300 crops, identity loss on).
 Prints wall and CPU seconds per phase and per iteration: visibility (numba z-buffer),
 forward (torch render + losses), backward, identity (SFace on the front view, every k-th
-step), refresh (contour re-match), step (Adam). CPU time is the process's (all threads): on
+step), refresh (contour re-match), step (Adam), refine (the depth refinement after the loop,
+once: its ms/it column is not per step). CPU time is the process's (all threads): on
 a shared machine whose load average exceeds its cores, wall time mostly measures the
 neighbours. The target (issue 6): optimize under 30 s on 2 cores, identity loss included.
 """
@@ -47,13 +48,17 @@ def main() -> None:
           f"threads {s.threads}  identity weight {s.weights.identity} every {s.identity_every}")
     print(f"load average: {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)")
     print(f"{'phase':<12}{'wall s':>9}{'cpu s':>9}{'wall ms/it':>12}{'cpu ms/it':>11}")
-    for k in ("visibility", "forward", "backward", "identity", "refresh", "step", "loop"):
+    for k in ("visibility", "forward", "backward", "identity", "refresh", "step", "refine", "loop"):
         w, c = t.get(f"{k}_s", 0.0), t.get(f"{k}_cpu_s", 0.0)
         print(f"{k:<12}{w:9.2f}{c:9.2f}{1e3 * w / n:12.1f}{1e3 * c / n:11.1f}")
     print(f"setup {t['setup_s']:.2f} s (wall), identity network setup {t.get('identity_setup_s', 0):.2f} s")
     print(f"optimize total: {wall:.2f} s wall, {cpu:.2f} s CPU (incl. writing outputs)")
     print(f"final losses: { {k: (None if v is None else round(v, 4)) for k, v in doc['final_losses'].items()} }")
     print(f"identity cosine: {doc['identity_cosine']}")
+    if doc.get("refine"):
+        r = doc["refine"]
+        print(f"refine: {r['iterations']} Gauss-Newton iterations, {r['depth_samples']} depth samples, "
+              f"correction {r['correction_deg']:.2f} deg / {r['correction_mm']:.2f} mm")
 
 
 if __name__ == "__main__":

@@ -339,3 +339,45 @@ def test_config_yaml_optimize_section_matches_the_code_defaults():
 
     check(cfg, defaults)
     assert S.make(cfg).to_dict() == defaults
+
+
+# --- depth refinement (fitting.depth_refine) ---------------------------------------------------
+
+def test_depth_refine_recovers_shape_and_pose_from_the_depth(ict_model, scene):
+    """From the mean shape, placed 1 deg / 2 mm off (fit-init's perturbed front pose, the views'
+    true relative poses: the refinement keeps those, Adam has aligned them), the Gauss-Newton
+    fit to the views' depth alone gets the face within a fraction of a millimetre."""
+    from hifihead.fitting import depth_refine
+    root, c_true, poses = scene
+    vdoc = json.loads((root / "views" / "views.json").read_text())
+    idoc = json.loads((root / "init" / "fit-init.json").read_text())
+    front0 = np.asarray(idoc["poses"][0]["model_to_camera"]).reshape(4, 4)
+    T0 = np.stack([poses[g] @ np.linalg.inv(poses["front"]) @ front0 for g in ("front", "left", "right")])
+    K = len(c_true)
+    r = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K), S.Refine())
+    err0 = _init_error(ict_model, root, c_true, poses)
+    errs = [face_error_mm(ict_model, r.identity, r.poses[b], c_true, poses[g])
+            for b, g in enumerate(("front", "left", "right"))]
+    assert max(errs) < 0.15 * err0 and max(errs) < 0.5, (errs, err0)
+    assert r.info["iterations"] >= 2 and r.info["mean_abs_mm_history"][-1] < r.info["mean_abs_mm_history"][0]
+    # the views keep their relative poses: one rigid correction for all
+    rel0 = T0[1] @ np.linalg.inv(T0[0])
+    rel = r.poses[1] @ np.linalg.inv(r.poses[0])
+    assert np.allclose(rel, rel0, atol=1e-9)
+
+
+def test_refine_runs_after_adam_and_switches_off(ict_model, ict_model_dir, scene, tmp_path):
+    root, c_true, poses = scene
+    on = _run(ict_model, ict_model_dir, root, tmp_path / "on")
+    off = _run(ict_model, ict_model_dir, root, tmp_path / "off", refine={"iterations": 0})
+    assert on["refine"]["iterations"] >= 1 and off["refine"] is None
+
+    def err(doc):
+        front = next(v for v in doc["views_used"] if v["group"] == "front")
+        return face_error_mm(ict_model, np.asarray(doc["shape"]["identity"]),
+                             np.asarray(front["model_to_camera"]).reshape(4, 4), c_true, poses["front"])
+    assert err(on) < 0.7 * err(off), (err(on), err(off))
+    # the final render/losses are of the refined fit: its depth residual is the smaller one
+    assert on["final_losses"]["depth"] < off["final_losses"]["depth"]
+    nodepth = _run(ict_model, ict_model_dir, root, tmp_path / "nd", iterations=2, weights={"depth": 0.0})
+    assert nodepth["refine"] is None

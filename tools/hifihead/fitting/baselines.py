@@ -33,10 +33,13 @@ from ..register import nicp as nicp_mod
 from ..register import rigid
 from ..register.surface import Surface, submesh
 from . import landmarks as L
+from . import surface_fit as SF
+from . import depth_surface as DS
+from .depth_surface import crop_near, depth_mesh, depth_points  # noqa: F401 (public here too)
 
 VIEWS_FORMAT = "hifihead.views/1"
 TRUTH_FORMAT = "hifihead.capture-truth/1"
-REGION = "face_narrow"          # the model's face region the baselines fit (the scored region of ICT heads)
+REGION = SF.FACE_REGION
 
 
 @dataclass
@@ -71,63 +74,11 @@ def load_views(views_dir: Path) -> Views:
     return Views(Path(views_dir), doc, views, names.index("front") if "front" in names else 0)
 
 
-# --- depth -------------------------------------------------------------------------------------
+# --- depth (fitting.depth_surface, on a select-frames folder) ---------------------------------
 
 def read_depth(views: Views, view: dict) -> tuple[np.ndarray, Intrinsics]:
     """(H, W) float64 depth (0 = none) and its intrinsics."""
-    path = views.root / view["depth"]
-    d = artefacts.read_exr(path)
-    d = np.asarray(d[..., 0] if d.ndim == 3 else d, np.float64)
-    K = Intrinsics.from_json(view.get("depth_intrinsics") or view["color_intrinsics"])
-    if d.shape != (K.height, K.width):
-        K = K.scaled(d.shape[1], d.shape[0])
-    return np.where(np.isfinite(d) & (d > 0), d, 0.0), K
-
-
-def depth_points(depth: np.ndarray, K: Intrinsics, stride: int = 1) -> np.ndarray:
-    """Back-projected valid pixels (M, 3), camera frame, every ``stride``-th pixel each way."""
-    v, u = np.nonzero(depth[::stride, ::stride] > 0)
-    v, u = v * stride, u * stride
-    z = depth[v, u]
-    return np.column_stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z])
-
-
-def depth_mesh(depth: np.ndarray, K: Intrinsics, max_jump: float = 0.006,
-               max_angle_deg: float = 78.0) -> tuple[np.ndarray, np.ndarray]:
-    """Triangulate a depth map on its pixel grid: vertices (M, 3) camera frame, triangles (F, 3).
-
-    Two triangles per 2x2 block of valid pixels, dropped when their depths spread more than
-    ``max_jump`` metres or when they are seen at more than ``max_angle_deg`` from their normal:
-    the "curtains" a grid triangulation hangs across silhouettes and occlusions (behind the
-    nose in a side view) are steep to the ray, while skin the sensor measured is not.
-    """
-    valid = depth > 0
-    idx = np.full(depth.shape, -1, np.int64)
-    idx[valid] = np.arange(int(valid.sum()))
-    pts = depth_points(depth, K)                                 # same row-major order as idx
-    a, b, c, d = idx[:-1, :-1], idx[:-1, 1:], idx[1:, :-1], idx[1:, 1:]
-    za, zb, zc, zd = depth[:-1, :-1], depth[:-1, 1:], depth[1:, :-1], depth[1:, 1:]
-    tris = []
-    for (i, j, k), (zi, zj, zk) in (((a, c, b), (za, zc, zb)), ((b, c, d), (zb, zc, zd))):
-        good = (i >= 0) & (j >= 0) & (k >= 0)
-        good &= np.maximum(np.maximum(zi, zj), zk) - np.minimum(np.minimum(zi, zj), zk) <= max_jump
-        tris.append(np.stack([i[good], j[good], k[good]], axis=1))
-    tris = np.concatenate(tris)
-    p0, p1, p2 = pts[tris[:, 0]], pts[tris[:, 1]], pts[tris[:, 2]]
-    n = np.cross(p1 - p0, p2 - p0)
-    ray = (p0 + p1 + p2) / 3.0
-    cos = np.abs((n * ray).sum(axis=1)) / np.maximum(np.linalg.norm(n, axis=1) * np.linalg.norm(ray, axis=1), 1e-30)
-    return pts, tris[cos >= np.cos(np.radians(max_angle_deg))]
-
-
-def crop_near(points: np.ndarray, triangles: np.ndarray | None, surface: Surface,
-              max_distance: float) -> tuple[np.ndarray, np.ndarray | None]:
-    """Keep the points (M, 3) within max_distance of a surface (and the triangles among them)."""
-    keep = surface.closest(points).distance <= max_distance
-    if triangles is None:
-        return points[keep], None
-    idx, tris = submesh(triangles, keep, len(points))
-    return points[idx], tris
+    return DS.read_depth(views.root, view)
 
 
 # --- mean face ---------------------------------------------------------------------------------
@@ -164,8 +115,8 @@ def align_mean_face(views: Views, model: package.MorphableModel, vertices: np.nd
     region, rtris = submesh(model.triangles, np.asarray(model.vertex_sets[REGION]), model.n_vertices)
     placed = rigid.apply(t_lm, V[region])
     depth, K = read_depth(views, view)
-    dv, dt = depth_mesh(depth, K, max_jump)
-    dv, dt = crop_near(dv, dt, Surface(placed, rtris), crop_m)
+    dv, dt = DS.depth_mesh(depth, K, max_jump)
+    dv, dt = DS.crop_near(dv, dt, Surface(placed, rtris), crop_m)
     if len(dt) < 100:
         raise InputError(views.root / view["depth"], f"only {len(dt)} depth triangles near the face")
     normals = vertex_normals(V[region], rtris)
@@ -193,23 +144,11 @@ def mean_face(views: Views, model: package.MorphableModel) -> BaselineResult:
 
 def fused_depth(views: Views, near: Surface, crop_m: float = 0.02, max_jump: float = 0.006
                 ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
-    """Every view's depth, triangulated, moved into the front frame and cropped to within
-    ``crop_m`` of ``near`` (front frame): vertices (M, 3), triangles (F, 3), per-view counts."""
-    vs, ts, counts, offset = [], [], [], 0
-    for v in views.views:
-        depth, K = read_depth(views, v)
-        p, t = depth_mesh(depth, K, max_jump)
-        to_front = np.linalg.inv(np.asarray(v.get("front_to_view", np.eye(4).ravel().tolist()),
-                                            np.float64).reshape(4, 4))
-        p = rigid.apply(to_front, p)
-        p, t = crop_near(p, t, near, crop_m)
-        counts.append({"group": v["group"], "vertices": int(len(p)), "triangles": int(len(t))})
-        vs.append(p), ts.append(t + offset)
-        offset += len(p)
-    V, T = np.concatenate(vs), np.concatenate(ts)
-    if len(T) < 100:
-        raise InputError(views.root / "views.json", "the views' depth has almost no surface near the face")
-    return V, T, counts
+    """Every view's depth moved into the front frame with views.json's ``front_to_view``,
+    cropped to within ``crop_m`` of ``near``: ``depth_surface.fused_depth``."""
+    to_front = [np.linalg.inv(np.asarray(v.get("front_to_view", np.eye(4).ravel().tolist()), np.float64).reshape(4, 4))
+                for v in views.views]
+    return DS.fused_depth(views.root, views.views, to_front, near, crop_m, max_jump)
 
 
 def nicp_baseline(views: Views, model: package.MorphableModel, schedule=nicp_mod.DEFAULT_SCHEDULE,
@@ -285,64 +224,23 @@ def oracle(views: Views, model: package.MorphableModel, truth_dir: Path, iterati
 
     region, rtris = submesh(model.triangles, np.asarray(model.vertex_sets[REGION]), model.n_vertices)
     k = model.identity.shape[0] if n_components is None else min(n_components, model.identity.shape[0])
-    B = np.asarray(model.identity[:k][:, region], np.float64)          # (K, n, 3)
     mu = np.asarray(model.mean, np.float64)[region]
     lm68 = np.asarray(model.vertex_sets["landmarks68"], np.int64)
     remap = np.full(model.n_vertices, -1, np.int64)
     remap[region] = np.arange(len(region))
     inner = np.arange(17, 68)
-    T = rigid.umeyama(mu[remap[lm68[inner]]], gt_lm[inner], scale=False)   # model -> GT frame
-    c = np.zeros(k)
-    history = []
-    for it in range(iterations):
-        X = mu + np.tensordot(c, B, axes=1)                             # (n, 3) model frame
-        R, t = T[:3, :3], T[:3, 3]
-        Y = X @ R.T + t
-        RB = np.einsum("ij,knj->kni", R, B)                            # (K, n, 3) basis in GT frame
-        o = Y.mean(axis=0)
-        rows, rhs = [], []
-        # pred -> GT: each face vertex to its closest GT face point
-        c1 = gt_surface.closest(Y)
-        keep = (c1.distance <= max_distance) & ~c1.on_boundary
-        n1 = c1.normal[keep]
-        rows.append(np.hstack([np.einsum("kni,ni->nk", RB[:, keep], n1), np.cross(Y[keep] - o, n1), n1]))
-        rhs.append(-((Y[keep] - c1.points[keep]) * n1).sum(axis=1))
-        # GT -> pred: each GT face vertex to its closest point on the predicted face
-        c2 = Surface(Y, rtris).closest(G)
-        keep2 = (c2.distance <= max_distance) & ~c2.on_boundary
-        tri = rtris[c2.triangle[keep2]]                                 # (m, 3)
-        bary = c2.bary[keep2]
-        n2 = gt_normals[keep2] * np.sign((gt_normals[keep2] * c2.normal[keep2]).sum(axis=1, keepdims=True) + 1e-12)
-        P = np.einsum("mj,mjd->md", bary, Y[tri])
-        Bp = np.einsum("mj,kmjd->kmd", bary, RB[:, tri])                # (K, m, 3)
-        rows.append(np.hstack([np.einsum("kmd,md->mk", Bp, n2), np.cross(P - o, n2), n2]))
-        rhs.append(-((P - G[keep2]) * n2).sum(axis=1))
-        J, r = np.vstack(rows), np.concatenate(rhs)
-        history.append(1e3 * float(np.abs(rhs[1]).mean()))
-        # IRLS towards the scored statistic (mean absolute GT -> prediction distance): L1
-        # weights delta / sqrt(r^2 + delta^2); the other direction only keeps the surface honest
-        w = l1_delta_m / np.sqrt(r ** 2 + l1_delta_m ** 2)
-        w[: len(rhs[0])] *= reverse_weight
-        A = J.T @ (J * w[:, None])
-        b = J.T @ (w * r)
-        A[:k, :k] += sigma_m ** 2 * np.eye(k)
-        b[:k] -= sigma_m ** 2 * c
-        A += 1e-12 * np.eye(len(A))
-        d = np.linalg.solve(A, b)
-        c = c + d[:k]
-        delta = np.eye(4)
-        rot = rigid.rodrigues(d[k:k + 3])
-        delta[:3, :3] = rot
-        delta[:3, 3] = o + d[k + 3:] - rot @ o
-        T = delta @ T
-        if len(history) >= 3 and abs(history[-2] - history[-1]) < tol * history[-1]:
-            break
+    T0 = rigid.umeyama(mu[remap[lm68[inner]]], gt_lm[inner], scale=False)   # model -> GT frame
+    res = SF.fit(mu, model.identity[:k][:, region], rtris, SF.Target(G, gt_normals, gt_surface), T0, np.zeros(k),
+                 iterations=iterations, sigma_m=sigma_m, max_distance=max_distance, l1_delta_m=l1_delta_m,
+                 reverse_weight=reverse_weight, tol=tol)
+    c, T, history, it = res.coefficients, res.transform, res.history_mm, res.iterations - 1
     full = model.shape(c.astype(np.float32) if k == model.identity.shape[0] else
                        np.concatenate([c, np.zeros(model.identity.shape[0] - k)]).astype(np.float32))
     to_front = gt_to_front @ T
     info = {"truth": str(tpath), "iterations": it + 1, "mean_abs_mm_history": history, "sigma_m": sigma_m,
             "l1_delta_m": l1_delta_m, "reverse_weight": reverse_weight,
-            "n_components": int(k), "pairs": {"pred_to_gt": int(keep.sum()), "gt_to_pred": int(keep2.sum())},
+            "n_components": int(k), "pairs": {"pred_to_gt": res.pairs["model_to_data"],
+                                              "gt_to_pred": res.pairs["data_to_model"]},
             "model_to_gt": T.reshape(-1)}
     return BaselineResult(rigid.apply(to_front, full), np.asarray(model.triangles), to_front, info, c)
 

@@ -8,7 +8,10 @@ expression weights}. Each Adam step renders every view with the deferred rendere
 
     w_rgb L_rgb + w_depth L_depth + w_id L_id + w_lan L_lan + w_shp |c|^2 + w_alb |a|^2
 
-(``fitting.losses``). Only the face-part triangles of UV tile 0 are drawn: the albedo map
+(``fitting.losses``). After the last step, ``fitting.depth_refine`` fits the identity and one
+rigid correction to the views' fused depth by robust Gauss-Newton (``refine`` settings; Adam
+on the joint objective stops well short of the depth's own optimum); the final render, losses
+and outputs are of the refined fit. Only the face-part triangles of UV tile 0 are drawn: the albedo map
 covers that tile, and the eyeballs need not occlude anything because the photometric mask
 excludes the eye openings and the depth/landmark terms never look inside them (the eyeballs
 sit behind the lids; without them the eye holes are simply uncovered pixels).
@@ -39,6 +42,7 @@ from ..errors import InputError
 from ..model import package
 from ..render import deferred as D
 from . import crops as C
+from . import depth_refine
 from . import landmarks as LM
 from . import losses as Lo
 from .settings import Settings
@@ -256,6 +260,18 @@ def pose_matrices(pb: Problem, p: Params) -> np.ndarray:
     return T
 
 
+def set_poses(pb: Problem, p: Params, T: np.ndarray) -> None:
+    """Write (B, 4, 4) model -> camera poses into the pose parameters (inverse of pose_matrices)."""
+    import cv2
+    R0, t0, c = pb.R0.cpu().numpy().astype(np.float64), pb.t0.cpu().numpy(), pb.centre.cpu().numpy()
+    Rd = T[:, :3, :3] @ R0.transpose(0, 2, 1)
+    w = np.stack([cv2.Rodrigues(r)[0][:, 0] for r in Rd])
+    tr = T[:, :3, 3] - np.einsum("bij,bj->bi", Rd, t0 - c) - c
+    with torch.no_grad():
+        p.rotation.copy_(torch.as_tensor(w, dtype=p.rotation.dtype))
+        p.translation.copy_(torch.as_tensor(tr, dtype=p.translation.dtype))
+
+
 def _camera_normals(pb: Problem, p: Params, Vc: torch.Tensor) -> torch.Tensor:
     """(B, n, 3) vertex normals in each camera. Without per-view expressions the shape is
     shared, so its normals are computed once and rotated (4x less work for 4 views)."""
@@ -362,6 +378,7 @@ class Result:
     lm_weight: np.ndarray                # (B, L)
     identity_cosine: dict[str, float | None]
     notes: list[str]
+    refine: dict | None = None           # depth refinement diagnostics (None: not run)
 
 
 def _albedo_map(alb_mean, alb_basis, p: Params) -> torch.Tensor | None:
@@ -419,8 +436,11 @@ def _losses(pb: Problem, p: Params, s: Settings, texture, contour: Contour, lm_w
 
 
 def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: IdentityTerm | None,
-             progress=None) -> Result:
+             progress=None, refine=None) -> Result:
+    """The Adam loop; ``refine(identity (K,), poses (B, 4, 4)) -> (identity, poses, info)``, when
+    given, runs once after the last step, before the final render and losses."""
     W = s.weights
+    refine_info = None
     notes: list[str] = []
     groups = [{"params": [p.identity, p.expression], "lr": s.lr},
               {"params": [p.albedo], "lr": s.lr},
@@ -442,6 +462,15 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
     tris_np = pb.tris.cpu().numpy()
     for it in range(s.iterations + 1):
         last = it == s.iterations
+        if last and refine is not None:
+            tr = timers.start()
+            c_new, T_new, refine_info = refine(p.identity.detach().cpu().numpy().astype(np.float64),
+                                               pose_matrices(pb, p))
+            with torch.no_grad():
+                p.identity.copy_(torch.as_tensor(c_new, dtype=p.identity.dtype))
+            set_poses(pb, p, T_new)
+            contour = None                      # re-match the contour on the refined shape
+            timers.add("refine", tr)
         with torch.no_grad():
             Vd = camera_vertices(pb, p)
         if it % s.refresh_every == 0 or contour is None:
@@ -509,7 +538,7 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
     if not use_id and W.identity > 0:
         notes.append("identity loss requested but no identity network is available: term skipped")
     return Result(p, pose_matrices(pb, p), history, dict(timers), final, renders, projected.cpu().numpy() * (pb.size / 300.0),
-                  lm_w.cpu().numpy(), cos, notes)
+                  lm_w.cpu().numpy(), cos, notes, refine_info)
 
 
 # --- the stage ---------------------------------------------------------------------------------
@@ -612,7 +641,23 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
         except (ImportError, FileNotFoundError, OSError, KeyError, ValueError, InputError) as e:
             notes.append(f"identity network {s.identity_network!r} unavailable ({e})")
     t_setup = time.perf_counter() - t0
-    res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress)
+    refine_fn = None
+    if s.refine.iterations > 0 and s.weights.depth > 0:
+        if pb.expr is not None:
+            notes.append("depth refinement skipped: it fits the neutral shape, and expressions are on")
+        else:
+            used = {v["group"]: v for v in vdoc["views"]}
+            entries = [used[v.group] for v in views]
+            front_i = next((i for i, v in enumerate(views) if v.group == "front"), 0)
+
+            def refine_fn(c, T):
+                try:
+                    r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c, s.refine)
+                except InputError as e:         # e.g. depth almost all holes: keep Adam's result
+                    notes.append(f"depth refinement skipped: {e}")
+                    return c, T, None
+                return r.identity, r.poses, r.info
+    res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress, refine=refine_fn)
     res.notes[:0] = notes
     res.timings["setup_s"] = t_setup
     res.timings["identity_setup_s"] = time.perf_counter() - t_id - res.timings["loop_s"]

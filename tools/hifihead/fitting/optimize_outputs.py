@@ -143,6 +143,7 @@ def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_di
             "sh_layout": "per view 27 values: 9 irradiance-basis coefficients (H_0 = 1 is unit ambient) for R, then G, then B",
             "final_losses": {k: _finite(v) for k, v in res.final.items()},
             "identity_cosine": res.identity_cosine,
+            "refine": res.refine,
             "timings": res.timings,
             "notes": res.notes,
             "files": {"mesh": "mesh.ply", "mesh_front": "mesh_front.ply",

@@ -24,6 +24,21 @@ class Weights:
 
 
 @dataclass
+class Refine:
+    """The depth refinement after the Adam loop (``fitting.depth_refine``): identity and a rigid
+    correction fitted to the views' fused depth by robust point-to-plane Gauss-Newton."""
+
+    iterations: int = 10                 # 0 switches it off (converges in ~10 on the evaluation captures)
+    feature_weight: float = 3.0          # nose, mouth and eye regions count this much (1 = uniform)
+    l1_delta_mm: float = 0.5             # IRLS towards L1 beyond this residual
+    reverse_weight: float = 0.25         # model -> depth pairs relative to depth -> model
+    sigma_mm: float = 0.5                # ridge prior sigma^2 ||c||^2
+    voxel_mm: float = 0.7                # one depth sample per cube of this side
+    max_distance_mm: float = 10.0        # pairs farther apart do not count
+    crop_mm: float = 20.0                # depth kept within this of the placed face region
+
+
+@dataclass
 class Settings:
     iterations: int = 150
     lr: float = 0.05                     # Adam, coefficients (paper)
@@ -37,6 +52,7 @@ class Settings:
     crop_scale: float = 1.35             # crop side / landmark box side
     views: list[str] | None = None       # groups to use (None = all present)
     weights: Weights = field(default_factory=Weights)
+    refine: Refine = field(default_factory=Refine)
     depth_mask_grow: float = 0.04        # depth loss: face oval dilated by this x crop size (the
                                          # oval runs inside the jaw outline; 0.08 hurt the nose)
     depth_clip_mm2: dict[str, float] = field(default_factory=lambda: {"default": 16.0, "up": 4.0})
@@ -154,6 +170,10 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
         raise ValueError("iterations >= 0, crop_size >= 32, refresh_every, identity_every, lr_decay_every >= 1")
     if any(getattr(s.weights, f.name) < 0 for f in dataclasses.fields(s.weights)):
         raise ValueError("weights must be >= 0")
+    r = s.refine
+    if r.iterations < 0 or r.feature_weight <= 0 or r.l1_delta_mm <= 0 or r.reverse_weight < 0 or r.sigma_mm < 0 \
+            or r.voxel_mm <= 0 or r.max_distance_mm <= 0 or r.crop_mm <= 0:
+        raise ValueError("refine: iterations, reverse_weight, sigma_mm >= 0; the other values > 0")
     if s.depth_norm not in ("l1", "l2"):
         raise ValueError(f"depth_norm: expected l1 or l2, got {s.depth_norm!r}")
     if s.device not in ("auto", "cpu", "cuda"):

@@ -1,0 +1,78 @@
+"""Depth refinement: the identity and a rigid correction fitted to the views' fused depth.
+
+Adam on the joint analysis-by-synthesis objective (``fitting.optimize``) stops short of the
+depth's own optimum: on the evaluation captures a robust Gauss-Newton fit of the face region to
+the fused depth, started from Adam's result, lowered the mean error after ICP by 30 % on the
+ffhq-uv head and ~20 % on the population heads (README, "Fitting evaluation"). So optimize ends
+with this step:
+
+1. every view's depth (full resolution, pixel-grid triangulated) is moved into the front camera
+   with the optimised poses (front <- view = T_front T_view^-1) and cropped near the face;
+2. the samples are thinned to one per voxel (area weighting, not pixel-count weighting);
+3. ``surface_fit.fit`` solves for (c, rigid) with the nose, mouth and eye regions weighted up
+   (``feature_weight``; the regions the paper weights up too, and where a uniformly weighted
+   fit leaves most of its error on these captures);
+4. every view's pose gets the same rigid correction (the views' relative poses are kept).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..geometry import vertex_normals
+from ..model import package
+from ..register import rigid
+from ..register.surface import Surface, submesh
+from . import depth_surface as DS
+from . import surface_fit as SF
+from .settings import Refine
+
+FEATURE_REGIONS = ("nose", "mouth", "eyes")
+
+
+@dataclass
+class RefineResult:
+    identity: np.ndarray          # (K,)
+    poses: np.ndarray             # (B, 4, 4) model -> each view's camera
+    info: dict                    # JSON-ready diagnostics
+
+
+def feature_weights(model: package.MorphableModel, region: np.ndarray, weight: float) -> np.ndarray:
+    """(n,) per region vertex: 1 + (weight - 1) x membership of the nose/mouth/eye regions."""
+    m = np.zeros(model.n_vertices)
+    for name in FEATURE_REGIONS:
+        if name in model.regions:
+            m = np.maximum(m, np.asarray(model.regions[name], np.float64))
+    return 1.0 + (weight - 1.0) * m[region]
+
+
+def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
+           identity: np.ndarray, s: Refine) -> RefineResult:
+    """Refine ``identity`` (K,) and the views' ``poses`` (B, 4, 4 model -> camera; ``views``
+    are their views.json entries, ``front`` the reference) on the views' depth."""
+    poses = np.asarray(poses, np.float64)
+    k = len(identity)
+    region, rtris = submesh(model.triangles, np.asarray(model.vertex_sets[SF.FACE_REGION]), model.n_vertices)
+    mu = np.asarray(model.mean, np.float64)[region]
+    basis = model.identity[:k][:, region]
+    T_front = poses[front]
+    placed = rigid.apply(T_front, mu + np.tensordot(np.asarray(identity, np.float64), basis, axes=1))
+    to_front = [T_front @ np.linalg.inv(T) for T in poses]
+    V, F, counts = DS.fused_depth(views_dir, views, to_front, Surface(placed, rtris), s.crop_mm * 1e-3)
+    keep = DS.voxel_thin(V, s.voxel_mm * 1e-3)
+    normals = vertex_normals(V, F)
+    target = SF.Target(V[keep], normals[keep], Surface(V, F))
+    res = SF.fit(mu, basis, rtris, target, T_front, identity, iterations=s.iterations, sigma_m=s.sigma_mm * 1e-3,
+                 max_distance=s.max_distance_mm * 1e-3, l1_delta_m=s.l1_delta_mm * 1e-3,
+                 reverse_weight=s.reverse_weight, vertex_weight=feature_weights(model, region, s.feature_weight))
+    correction = res.transform @ np.linalg.inv(T_front)                 # in the front camera
+    new_poses = np.stack([np.linalg.inv(tf) @ res.transform for tf in to_front])
+    info = {"iterations": res.iterations, "mean_abs_mm_history": res.history_mm, "pairs": res.pairs,
+            "depth_samples": int(len(keep)), "fused_depth": counts,
+            "correction_deg": rigid.rotation_angle_deg(correction),
+            "correction_mm": 1e3 * float(np.linalg.norm(rigid.apply(correction, placed.mean(0)[None])[0] - placed.mean(0))),
+            "identity_change": float(np.linalg.norm(res.coefficients - identity))}
+    return RefineResult(res.coefficients, new_poses, info)
