@@ -366,6 +366,26 @@ def test_depth_refine_recovers_shape_and_pose_from_the_depth(ict_model, scene):
     assert np.allclose(rel, rel0, atol=1e-9)
 
 
+def test_depth_refine_moves_misaligned_views(ict_model, scene):
+    """With fit-init's independently perturbed poses (1 deg, 2 mm each) the views' depth does
+    not line up; views_move gives each non-front view its own rigid correction and recovers."""
+    from hifihead.fitting import depth_refine
+    root, c_true, poses = scene
+    vdoc = json.loads((root / "views" / "views.json").read_text())
+    idoc = json.loads((root / "init" / "fit-init.json").read_text())
+    T0 = np.stack([np.asarray(p["model_to_camera"]).reshape(4, 4) for p in idoc["poses"]])
+    K = len(c_true)
+    groups = ("front", "left", "right")
+    fixed = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K), S.Refine())
+    moved = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K),
+                                S.Refine(views_move=True))
+    err_fixed = max(face_error_mm(ict_model, fixed.identity, fixed.poses[b], c_true, poses[g]) for b, g in enumerate(groups))
+    err_moved = max(face_error_mm(ict_model, moved.identity, moved.poses[b], c_true, poses[g]) for b, g in enumerate(groups))
+    assert err_moved < 0.5 and err_moved < 0.25 * err_fixed, (err_moved, err_fixed)
+    assert [m["group"] for m in moved.info["view_corrections"]] == ["left", "right"]
+    assert all(m["deg"] > 0.3 for m in moved.info["view_corrections"])
+
+
 def test_refine_runs_after_adam_and_switches_off(ict_model, ict_model_dir, scene, tmp_path):
     root, c_true, poses = scene
     on = _run(ict_model, ict_model_dir, root, tmp_path / "on")

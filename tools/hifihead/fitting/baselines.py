@@ -230,7 +230,7 @@ def oracle(views: Views, model: package.MorphableModel, truth_dir: Path, iterati
     remap[region] = np.arange(len(region))
     inner = np.arange(17, 68)
     T0 = rigid.umeyama(mu[remap[lm68[inner]]], gt_lm[inner], scale=False)   # model -> GT frame
-    res = SF.fit(mu, model.identity[:k][:, region], rtris, SF.Target(G, gt_normals, gt_surface), T0, np.zeros(k),
+    res = SF.fit(mu, model.identity[:k][:, region], rtris, SF.Target(G, gt_normals, [gt_surface]), T0, np.zeros(k),
                  iterations=iterations, sigma_m=sigma_m, max_distance=max_distance, l1_delta_m=l1_delta_m,
                  reverse_weight=reverse_weight, tol=tol)
     c, T, history, it = res.coefficients, res.transform, res.history_mm, res.iterations - 1

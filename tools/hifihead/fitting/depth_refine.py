@@ -49,6 +49,30 @@ def feature_weights(model: package.MorphableModel, region: np.ndarray, weight: f
     return 1.0 + (weight - 1.0) * m[region]
 
 
+def _target(V: np.ndarray, F: np.ndarray, counts: list[dict], order: list[int], voxel: float) -> SF.Target:
+    """The fused depth (vertices V, triangles F, views in order with ``counts``) as a grouped
+    fit target: group g and surface g are view ``order[g]`` (group 0 stays put); each view
+    thinned to one sample per voxel, and a sample seen by n views weighted 1/n, so that
+    overlapping views do not count twice."""
+    nv = np.array([c["vertices"] for c in counts])
+    nt = np.array([c["triangles"] for c in counts])
+    vo, to = np.concatenate([[0], np.cumsum(nv)]), np.concatenate([[0], np.cumsum(nt)])
+    normals = vertex_normals(V, F)
+    surfaces, idx, group = [], [], []
+    for g, b in enumerate(order):
+        if nt[b] == 0:
+            surfaces.append(None)
+            continue
+        surfaces.append(Surface(V[vo[b]:vo[b + 1]], F[to[b]:to[b + 1]] - vo[b]))
+        keep = vo[b] + DS.voxel_thin(V[vo[b]:vo[b + 1]], voxel)
+        idx.append(keep)
+        group.append(np.full(len(keep), g))
+    idx, group = np.concatenate(idx), np.concatenate(group)
+    key = np.floor(V[idx] / voxel).astype(np.int64)
+    _, inv, n = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    return SF.Target(V[idx], normals[idx], surfaces, group, 1.0 / n[inv.ravel()])
+
+
 def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
            identity: np.ndarray, s: Refine) -> RefineResult:
     """Refine ``identity`` (K,) and the views' ``poses`` (B, 4, 4 model -> camera; ``views``
@@ -62,16 +86,21 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     placed = rigid.apply(T_front, mu + np.tensordot(np.asarray(identity, np.float64), basis, axes=1))
     to_front = [T_front @ np.linalg.inv(T) for T in poses]
     V, F, counts = DS.fused_depth(views_dir, views, to_front, Surface(placed, rtris), s.crop_mm * 1e-3)
-    keep = DS.voxel_thin(V, s.voxel_mm * 1e-3)
-    normals = vertex_normals(V, F)
-    target = SF.Target(V[keep], normals[keep], Surface(V, F))
+    order = [front] + [b for b in range(len(views)) if b != front]
+    target = _target(V, F, counts, order, s.voxel_mm * 1e-3)
     res = SF.fit(mu, basis, rtris, target, T_front, identity, iterations=s.iterations, sigma_m=s.sigma_mm * 1e-3,
                  max_distance=s.max_distance_mm * 1e-3, l1_delta_m=s.l1_delta_mm * 1e-3,
-                 reverse_weight=s.reverse_weight, vertex_weight=feature_weights(model, region, s.feature_weight))
+                 reverse_weight=s.reverse_weight, vertex_weight=feature_weights(model, region, s.feature_weight),
+                 tol=s.tolerance, move_groups=s.views_move)
     correction = res.transform @ np.linalg.inv(T_front)                 # in the front camera
-    new_poses = np.stack([np.linalg.inv(tf) @ res.transform for tf in to_front])
+    # view b's depth now sits at D_b to_front_b in the front frame: model -> view b follows
+    Dv = res.corrections[np.argsort(order)]                           # per view, in the views' order
+    new_poses = np.stack([np.linalg.inv(Dv[b] @ tf) @ res.transform for b, tf in enumerate(to_front)])
+    view_moves = [{"group": v["group"], "deg": rigid.rotation_angle_deg(Dv[b]),
+                   "mm": 1e3 * float(np.linalg.norm(rigid.apply(Dv[b], placed.mean(0)[None])[0] - placed.mean(0)))}
+                  for b, v in enumerate(views) if b != front]
     info = {"iterations": res.iterations, "mean_abs_mm_history": res.history_mm, "pairs": res.pairs,
-            "depth_samples": int(len(keep)), "fused_depth": counts,
+            "depth_samples": int(len(target.points)), "fused_depth": counts, "view_corrections": view_moves,
             "correction_deg": rigid.rotation_angle_deg(correction),
             "correction_mm": 1e3 * float(np.linalg.norm(rigid.apply(correction, placed.mean(0)[None])[0] - placed.mean(0))),
             "identity_change": float(np.linalg.norm(res.coefficients - identity))}

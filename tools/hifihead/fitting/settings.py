@@ -29,6 +29,10 @@ class Refine:
     correction fitted to the views' fused depth by robust point-to-plane Gauss-Newton."""
 
     iterations: int = 10                 # 0 switches it off (converges in ~10 on the evaluation captures)
+    views_move: bool = False             # each view's depth also gets its own rigid correction (front
+                                         # fixed): for views Adam left misaligned; neutral on the
+                                         # evaluation captures (mean after ICP +0.001 / +0.005 / -0.005 mm)
+    tolerance: float = 0.003             # stop when the mean depth residual changes less (relative)
     feature_weight: float = 3.0          # nose, mouth and eye regions count this much (1 = uniform)
     l1_delta_mm: float = 0.5             # IRLS towards L1 beyond this residual
     reverse_weight: float = 0.25         # model -> depth pairs relative to depth -> model
@@ -171,9 +175,9 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
     if any(getattr(s.weights, f.name) < 0 for f in dataclasses.fields(s.weights)):
         raise ValueError("weights must be >= 0")
     r = s.refine
-    if r.iterations < 0 or r.feature_weight <= 0 or r.l1_delta_mm <= 0 or r.reverse_weight < 0 or r.sigma_mm < 0 \
+    if r.iterations < 0 or r.tolerance < 0 or r.feature_weight <= 0 or r.l1_delta_mm <= 0 or r.reverse_weight < 0 or r.sigma_mm < 0 \
             or r.voxel_mm <= 0 or r.max_distance_mm <= 0 or r.crop_mm <= 0:
-        raise ValueError("refine: iterations, reverse_weight, sigma_mm >= 0; the other values > 0")
+        raise ValueError("refine: iterations, tolerance, reverse_weight, sigma_mm >= 0; the other values > 0")
     if s.depth_norm not in ("l1", "l2"):
         raise ValueError(f"depth_norm: expected l1 or l2, got {s.depth_norm!r}")
     if s.device not in ("auto", "cpu", "cuda"):

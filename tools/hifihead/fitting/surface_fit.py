@@ -23,19 +23,28 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..register import rigid
-from ..register.surface import Surface
+from ..register.surface import Surface, boundary_edge_mask
 
 FACE_REGION = "face_narrow"     # the model's face region both fits use (the scored region of ICT heads)
 
 
 @dataclass
 class Target:
-    """points (M, 3) and unit normals (M, 3) to explain; surface: the same data as a mesh
-    (for the model -> data pairs)."""
+    """What the model is fitted to, in one frame.
+
+    points (M, 3) and unit normals (M, 3): the samples to explain (data -> model pairs);
+    surfaces: the same data as meshes, one per group (model -> data pairs); group: (M,) the
+    group of each sample (None: one group); weights: (M,) per-sample weights (None: 1).
+    Groups are parts of the data that may move rigidly against each other (the views of a
+    capture, whose relative poses are estimates): with ``fit(..., move_groups=True)`` every
+    group but group 0 gets its own rigid correction.
+    """
 
     points: np.ndarray
     normals: np.ndarray
-    surface: Surface
+    surfaces: list[Surface | None]
+    group: np.ndarray | None = None
+    weights: np.ndarray | None = None
 
 
 @dataclass
@@ -45,6 +54,16 @@ class SurfaceFit:
     iterations: int
     history_mm: list[float] = field(default_factory=list)   # mean |data -> model| per iteration
     pairs: dict = field(default_factory=dict)
+    corrections: np.ndarray | None = None   # (G, 4, 4) rigid motion of each data group (group 0: identity)
+
+
+def _twist(w: np.ndarray, o: np.ndarray) -> np.ndarray:
+    """(4, 4) rotation by axis-angle ``w`` about the point ``o``, then translation by ``w[3:]``."""
+    D = np.eye(4)
+    rot = rigid.rodrigues(w[:3])
+    D[:3, :3] = rot
+    D[:3, 3] = o + w[3:] - rot @ o
+    return D
 
 
 def _basis_rows(Bt: np.ndarray, corners: np.ndarray, bary: np.ndarray, normals: np.ndarray,
@@ -67,13 +86,15 @@ def _basis_rows(Bt: np.ndarray, corners: np.ndarray, bary: np.ndarray, normals: 
 def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Target, transform: np.ndarray,
         coefficients: np.ndarray, *, iterations: int = 30, sigma_m: float = 0.0005,
         prior: np.ndarray | None = None, max_distance: float = 0.01, l1_delta_m: float = 1e-4,
-        reverse_weight: float = 0.25, vertex_weight: np.ndarray | None = None, tol: float = 1e-3) -> SurfaceFit:
+        reverse_weight: float = 0.25, vertex_weight: np.ndarray | None = None, tol: float = 1e-3,
+        move_groups: bool = False) -> SurfaceFit:
     """Fit ``mean + c . basis`` (model frame), placed by ``transform``, to ``target``.
 
     mean: (n, 3) model-region vertices; basis: (K, n, 3); triangles: (F, 3) into the region;
     transform: (4, 4) initial model -> target frame; coefficients: (K,) initial c; prior: (K,)
     the ridge prior's centre (default 0); vertex_weight: (n,) weight of each region vertex
-    (data -> model pairs take their closest point's interpolated weight). Stops when the mean
+    (data -> model pairs take their closest point's interpolated weight); move_groups: solve
+    a rigid correction of every target group but the first, jointly. Stops when the mean
     data -> model residual changes by less than ``tol`` (relative) or after ``iterations``.
     """
     B = np.asarray(basis, np.float64)
@@ -87,7 +108,14 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     c0 = np.zeros(k) if prior is None else np.asarray(prior, np.float64)
     T = np.asarray(transform, np.float64).copy()
     vw = None if vertex_weight is None else np.asarray(vertex_weight, np.float64)
-    G, Gn = target.points, target.normals
+    G0, Gn0 = np.asarray(target.points, np.float64), np.asarray(target.normals, np.float64)
+    ng = len(target.surfaces)
+    grp = np.zeros(len(G0), np.int64) if target.group is None else np.asarray(target.group, np.int64)
+    sw = np.ones(len(G0)) if target.weights is None else np.asarray(target.weights, np.float64)
+    D = np.tile(np.eye(4), (ng, 1, 1))                                 # data group corrections
+    free = ng - 1 if move_groups else 0                                 # groups 1.. move
+    npar = k + 6 + 6 * free
+    model_boundary = boundary_edge_mask(tris)                           # same topology every iteration
     history: list[float] = []
     it = -1
     keep = keep2 = np.zeros(0, bool)
@@ -96,42 +124,74 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         R, t = T[:3, :3], T[:3, 3]
         Y = X @ R.T + t
         o = Y.mean(axis=0)
-        # model -> data
-        c1 = target.surface.closest(Y)
-        keep = (c1.distance <= max_distance) & ~c1.on_boundary
-        n1 = c1.normal[keep]
-        J1 = np.hstack([_basis_rows(Bt, np.flatnonzero(keep)[:, None], np.ones((len(n1), 1)), n1 @ R),
-                        np.cross(Y[keep] - o, n1), n1])
-        r1 = -((Y[keep] - c1.points[keep]) * n1).sum(axis=1)
+        if free:
+            G = np.einsum("mij,mj->mi", D[grp, :3, :3], G0) + D[grp, :3, 3]
+            Gn = np.einsum("mij,mj->mi", D[grp, :3, :3], Gn0)
+        else:
+            G, Gn = G0, Gn0
+        # model -> data: the closest point over all groups (queried in each group's own frame)
+        best = None
+        for g, surf in enumerate(target.surfaces):
+            if surf is None:                     # a group with no data
+                continue
+            Dinv = np.linalg.inv(D[g])
+            cg = surf.closest(rigid.apply(Dinv, Y))
+            q = rigid.apply(D[g], cg.points)
+            ng_ = cg.normal @ D[g, :3, :3].T
+            if best is None:
+                best = [cg.distance, q, ng_, cg.on_boundary, np.zeros(len(Y), np.int64)]
+            else:
+                better = cg.distance < best[0]
+                best[0] = np.where(better, cg.distance, best[0])
+                best[1][better], best[2][better] = q[better], ng_[better]
+                best[3] = np.where(better, cg.on_boundary, best[3])
+                best[4][better] = g
+        dist1, q1, nrm1, bnd1, g1 = best
+        keep = (dist1 <= max_distance) & ~bnd1
+        n1, q1, g1 = nrm1[keep], q1[keep], g1[keep]
+        J1 = np.zeros((len(n1), npar))
+        J1[:, :k] = _basis_rows(Bt, np.flatnonzero(keep)[:, None], np.ones((len(n1), 1)), n1 @ R)
+        J1[:, k:k + 3] = np.cross(Y[keep] - o, n1)
+        J1[:, k + 3:k + 6] = n1
+        r1 = -((Y[keep] - q1) * n1).sum(axis=1)
         # data -> model
-        c2 = Surface(Y, tris).closest(G)
+        c2 = Surface(Y, tris, boundary_edge=model_boundary).closest(G)
         keep2 = (c2.distance <= max_distance) & ~c2.on_boundary
         tri = tris[c2.triangle[keep2]]                                  # (m, 3)
         bary = c2.bary[keep2]
         n2 = Gn[keep2] * np.sign((Gn[keep2] * c2.normal[keep2]).sum(axis=1, keepdims=True) + 1e-12)
         P = np.einsum("mj,mjd->md", bary, Y[tri])
-        J2 = np.hstack([_basis_rows(Bt, tri, bary, n2 @ R), np.cross(P - o, n2).astype(np.float32),
-                        n2.astype(np.float32)])
-        r2 = -((P - G[keep2]) * n2).sum(axis=1)
+        Gk, g2 = G[keep2], grp[keep2]
+        J2 = np.zeros((len(n2), npar), np.float32)
+        J2[:, :k] = _basis_rows(Bt, tri, bary, n2 @ R)
+        J2[:, k:k + 3] = np.cross(P - o, n2)
+        J2[:, k + 3:k + 6] = n2
+        if free:
+            # a data point of group g moves with that group's correction: d(-q . n) = -(q - o) x n . w - n . v
+            for J, pts, nn, gg in ((J1, q1, n1, g1), (J2, Gk, n2, g2)):
+                rows = np.flatnonzero(gg > 0)
+                cols = k + 6 + 6 * (gg[rows] - 1)
+                Jg = np.hstack([-np.cross(pts[rows] - o, nn[rows]), -nn[rows]])
+                for a in range(6):
+                    J[rows, cols + a] = Jg[:, a]
+        r2 = -((P - Gk) * n2).sum(axis=1)
         history.append(1e3 * float(np.abs(r2).mean()) if len(r2) else float("nan"))
         w1 = reverse_weight * l1_delta_m / np.sqrt(r1 ** 2 + l1_delta_m ** 2)
-        w2 = l1_delta_m / np.sqrt(r2 ** 2 + l1_delta_m ** 2)
+        w2 = sw[keep2] * l1_delta_m / np.sqrt(r2 ** 2 + l1_delta_m ** 2)
         if vw is not None:
             w1 *= vw[keep]
             w2 *= np.einsum("mj,mj->m", bary, vw[tri])
-        J1 = J1.astype(np.float64)
         A = J1.T @ (J1 * w1[:, None]) + (J2.T @ (J2 * w2[:, None].astype(np.float32))).astype(np.float64)
-        b = J1.T @ (w1 * r1) + J2.T.astype(np.float64) @ (w2 * r2)
+        b = J1.T @ (w1 * r1) + (J2.T @ (w2 * r2).astype(np.float32)).astype(np.float64)
         A[:k, :k] += sigma_m ** 2 * np.eye(k)
         b[:k] -= sigma_m ** 2 * (c - c0)
         A += 1e-12 * np.eye(len(A))
         d = np.linalg.solve(A, b)
         c = c + d[:k]
-        delta = np.eye(4)
-        rot = rigid.rodrigues(d[k:k + 3])
-        delta[:3, :3] = rot
-        delta[:3, 3] = o + d[k + 3:] - rot @ o
-        T = delta @ T
+        T = _twist(d[k:k + 6], o) @ T
+        for g in range(1, free + 1):
+            D[g] = _twist(d[k + 6 * g:k + 6 * g + 6], o) @ D[g]
         if len(history) >= 3 and abs(history[-2] - history[-1]) < tol * history[-1]:
             break
-    return SurfaceFit(c, T, it + 1, history, {"model_to_data": int(keep.sum()), "data_to_model": int(keep2.sum())})
+    return SurfaceFit(c, T, it + 1, history, {"model_to_data": int(keep.sum()), "data_to_model": int(keep2.sum())},
+                      D)

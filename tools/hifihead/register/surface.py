@@ -35,7 +35,7 @@ class Surface:
     in the index space but never returned as closest (Open3D ignores them).
     """
 
-    def __init__(self, vertices: np.ndarray, triangles: np.ndarray):
+    def __init__(self, vertices: np.ndarray, triangles: np.ndarray, boundary_edge: np.ndarray | None = None):
         self.vertices = np.asarray(vertices, np.float64)
         self.triangles = np.asarray(triangles, np.int64)
         if self.triangles.ndim != 2 or self.triangles.shape[1] != 3 or len(self.triangles) == 0:
@@ -44,7 +44,8 @@ class Surface:
         self._scene = o3d.t.geometry.RaycastingScene()
         self._scene.add_triangles(o3d.core.Tensor((self.vertices - self.offset).astype(np.float32)),
                                   o3d.core.Tensor(self.triangles.astype(np.uint32)))
-        self.boundary_edge = boundary_edge_mask(self.triangles)   # (F, 3): edge k opposite corner k
+        # (F, 3): edge k opposite corner k; pass it in when the topology repeats (a moving mesh)
+        self.boundary_edge = boundary_edge_mask(self.triangles) if boundary_edge is None else boundary_edge
 
     def closest(self, points: np.ndarray) -> Closest:
         """Closest surface point of each query point (M, 3)."""
