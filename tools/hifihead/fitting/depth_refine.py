@@ -1,18 +1,20 @@
 """Depth refinement: the identity and a rigid correction fitted to the views' fused depth.
 
 Adam on the joint analysis-by-synthesis objective (``fitting.optimize``) stops short of the
-depth's own optimum: on the evaluation captures a robust Gauss-Newton fit of the face region to
-the fused depth, started from Adam's result, lowered the mean error after ICP by 30 % on the
-ffhq-uv head and ~20 % on the population heads (README, "Fitting evaluation"). So optimize ends
+depth's own optimum: on the evaluation captures this robust Gauss-Newton fit of the face region
+to the fused depth, started from Adam's result, lowered the mean error after ICP by 33 % on the
+ffhq-uv head and 21 % on the population heads (README, "Fitting evaluation"). So optimize ends
 with this step:
 
 1. every view's depth (full resolution, pixel-grid triangulated) is moved into the front camera
    with the optimised poses (front <- view = T_front T_view^-1) and cropped near the face;
-2. the samples are thinned to one per voxel (area weighting, not pixel-count weighting);
+2. each view is thinned to one sample per voxel and a sample n views share weighs 1/n (area
+   weighting, not pixel-count weighting);
 3. ``surface_fit.fit`` solves for (c, rigid) with the nose, mouth and eye regions weighted up
    (``feature_weight``; the regions the paper weights up too, and where a uniformly weighted
    fit leaves most of its error on these captures);
-4. every view's pose gets the same rigid correction (the views' relative poses are kept).
+4. every view's pose gets the same rigid correction (the views' relative poses are kept), or,
+   with ``views_move``, each non-front view also its own.
 """
 
 from __future__ import annotations
