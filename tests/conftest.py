@@ -14,6 +14,14 @@ REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = Path(os.environ.get("HIFIHEAD_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _network_cache(tmp_path_factory):
+    """Converted identity networks are cached in a session folder, not the user's home."""
+    if "HIFIHEAD_CACHE" not in os.environ:
+        os.environ["HIFIHEAD_CACHE"] = str(tmp_path_factory.mktemp("cache"))
+    yield
+
+
 def shared(*parts: str) -> Path:
     """A file under ../shared/data; skips the test when the shared data is not present."""
     p = SHARED_DATA.joinpath(*parts)

@@ -209,3 +209,20 @@ def test_blocked_dequantize_matches_the_onnx_definition():
         idx = np.arange(shape[axis]) // block          # element i uses scale i // block along axis
         ref = (x.astype(np.float32) - np.take(z, idx, axis=axis)) * np.take(s, idx, axis=axis)
         np.testing.assert_array_equal(dequantize_linear(x, s, z, axis, block), ref)
+
+
+def test_converted_network_cache_round_trips_and_heals(tmp_path):
+    """load_cached writes the folded graph once; a later load reads it (same outputs, no ONNX
+    parsing) and a corrupt cache file is rebuilt instead of failing."""
+    from hifihead.identity.onnx_torch import OnnxModule, load_cached
+    x = torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(0)) * 255
+    ref = OnnxModule(sface_path()).eval()(x)
+    first = load_cached(sface_path(), tmp_path).eval()
+    files = list(tmp_path.glob("*.pt"))
+    assert len(files) == 1 and not list(tmp_path.glob("*.tmp"))
+    second = load_cached(sface_path(), tmp_path).eval()
+    assert torch.allclose(first(x), ref) and torch.allclose(second(x), ref)
+    files[0].write_bytes(b"not a torch file")
+    healed = load_cached(sface_path(), tmp_path).eval()
+    assert torch.allclose(healed(x), ref)
+    assert files[0].stat().st_size > 1_000_000

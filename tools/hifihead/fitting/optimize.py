@@ -640,6 +640,7 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
             ident = IdentityTerm(front, s.identity_network, device)
         except (ImportError, FileNotFoundError, OSError, KeyError, ValueError, InputError) as e:
             notes.append(f"identity network {s.identity_network!r} unavailable ({e})")
+    t_ident = time.perf_counter() - t_id
     t_setup = time.perf_counter() - t0
     refine_fn = None
     if s.refine.iterations > 0 and s.weights.depth > 0:
@@ -660,6 +661,6 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
     res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress, refine=refine_fn)
     res.notes[:0] = notes
     res.timings["setup_s"] = t_setup
-    res.timings["identity_setup_s"] = time.perf_counter() - t_id - res.timings["loop_s"]
+    res.timings["identity_setup_s"] = t_ident
     return O.write(out, Path(views_dir), Path(init_dir), Path(model_dir), albedo_dir, vdoc, idoc, model, alb, pb,
                    res, s, t0)

@@ -16,6 +16,7 @@ computes (x - 127.5) / 128), crops aligned to the ArcFace 5-point template (``al
 from __future__ import annotations
 
 import importlib.util
+import os
 import threading
 from abc import ABC, abstractmethod
 from pathlib import Path
@@ -24,7 +25,7 @@ from typing import Callable
 import torch
 import torch.nn.functional as F
 
-from .onnx_torch import OnnxModule
+from .onnx_torch import load_cached
 
 SFACE_FILE = "face_recognition_sface_2021dec_int8bq.onnx"
 
@@ -55,7 +56,7 @@ class SFace(FeatureNetwork):
 
     def __init__(self, path: str | Path | None = None):
         self.path = Path(path) if path is not None else sface_path()
-        self.module = OnnxModule(self.path).eval()
+        self.module = load_cached(self.path, cache_dir()).eval()
         for p in self.module.buffers():
             p.requires_grad_(False)
 
@@ -64,6 +65,17 @@ class SFace(FeatureNetwork):
             raise ValueError(f"expected (B, 3, {self.input_size}, {self.input_size}) crops, got {tuple(x.shape)}")
         y = self.module(x.to(torch.float32) * 255.0)
         return F.normalize(y, dim=1)
+
+
+def cache_dir() -> Path | None:
+    """Where converted networks are kept: $HIFIHEAD_CACHE, else ~/.cache/hifihead (XDG);
+    HIFIHEAD_CACHE=off disables the cache."""
+    env = os.environ.get("HIFIHEAD_CACHE")
+    if env == "off":
+        return None
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "hifihead"
 
 
 def sface_path() -> Path:

@@ -3,7 +3,9 @@
 Loads an ONNX graph with the ``onnx`` package, folds every node whose inputs are all
 constants (weights, ``DequantizeLinear`` of block-quantised int8 weights, ``Reshape`` of a
 weight, ``Constant``) into float32 tensors once at load time, and runs the remaining nodes
-with ``torch.nn.functional`` so gradients reach the graph input. Only the operators that
+with ``torch.nn.functional`` so gradients reach the graph input. ``load_cached`` keeps the
+folded graph in a torch file keyed by the ONNX file's hash, so later processes skip
+``import onnx`` and the folding (~1.1 s of ``import onnx`` alone here). Only the operators that
 the supported recognition networks use are implemented; any other raises at load time.
 ``Conv`` followed by ``BatchNormalization`` (inference statistics, the conv output used
 nowhere else) is fused into one convolution, which halves the per-layer work on CPU.
@@ -150,6 +152,23 @@ class OnnxModule(torch.nn.Module):
             k += 1
         return out
 
+    # --- cached state --------------------------------------------------------------------
+    def state(self) -> dict:
+        """The folded graph as plain data (tensors, lists, dicts): ``from_state`` rebuilds it."""
+        return {"input": self.input_name, "output": self.output_name, "names": dict(self._names),
+                "nodes": [{"op": n.op, "inputs": n.inputs, "output": n.output, "attrs": n.attrs} for n in self._nodes],
+                "buffers": {k: v for k, v in self.named_buffers()}}
+
+    @classmethod
+    def from_state(cls, st: dict) -> "OnnxModule":
+        m = cls.__new__(cls)
+        torch.nn.Module.__init__(m)
+        m.input_name, m.output_name, m._names = st["input"], st["output"], dict(st["names"])
+        m._nodes = [_Node(n["op"], list(n["inputs"]), n["output"], dict(n["attrs"])) for n in st["nodes"]]
+        for k, v in st["buffers"].items():
+            m.register_buffer(k, v)
+        return m
+
     # --- run -----------------------------------------------------------------------------
     def _get(self, env: dict, name: str) -> torch.Tensor:
         buf = self._names.get(name)
@@ -195,3 +214,30 @@ class OnnxModule(torch.nn.Module):
             y = at.get("alpha", 1.0) * (A @ B)
             return y + at.get("beta", 1.0) * a[2] if len(a) > 2 else y
         raise ValueError(f"unsupported ONNX operator {op}")
+
+
+def load_cached(path: str | Path, cache_dir: str | Path | None, fuse_bn: bool = True) -> OnnxModule:
+    """``OnnxModule(path)``, through a cache file in ``cache_dir`` (None: no cache) named by
+    the ONNX file's SHA-256. A missing, stale or unreadable cache is rebuilt; the cache is
+    written to a temporary name and renamed, so concurrent processes never read half a file."""
+    import hashlib
+    import os
+    path = Path(path)
+    if cache_dir is None:
+        return OnnxModule(path, fuse_bn=fuse_bn)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:20]
+    cache = Path(cache_dir) / f"{path.stem}-{digest}{'-bn' if fuse_bn else ''}.pt"
+    if cache.is_file():
+        try:
+            return OnnxModule.from_state(torch.load(cache, weights_only=True))
+        except Exception:                      # noqa: BLE001 - any unreadable cache is rebuilt
+            pass
+    m = OnnxModule(path, fuse_bn=fuse_bn)
+    try:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(f"{cache.name}.{os.getpid()}.tmp")
+        torch.save(m.state(), tmp)
+        os.replace(tmp, cache)
+    except OSError:                            # a read-only home: run without the cache
+        pass
+    return m
