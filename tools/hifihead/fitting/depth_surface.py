@@ -71,11 +71,29 @@ def crop_near(points: np.ndarray, triangles: np.ndarray | None, surface: Surface
     lo = surface.vertices.min(axis=0) - max_distance
     hi = surface.vertices.max(axis=0) + max_distance
     keep = np.all((points >= lo) & (points <= hi), axis=1)     # cheap box test first
-    keep[keep] = surface.closest(points[keep]).distance <= max_distance
+    if keep.any():
+        keep[keep] = surface.closest(points[keep]).distance <= max_distance
     if triangles is None:
         return points[keep], None
     idx, tris = submesh(triangles, keep, len(points))
     return points[idx], tris
+
+
+def _crop_to(depth: np.ndarray, K: Intrinsics, points: np.ndarray, margin_m: float) -> tuple[np.ndarray, Intrinsics]:
+    """The part of a depth map (and its intrinsics) that can hold points within ``margin_m`` of
+    ``points`` (M, 3, this camera): their projected box, grown by the margin at their nearest
+    depth. Triangulating only that saves most of the work on a face that fills a fifth of
+    the image."""
+    z = points[:, 2]
+    if not (z > 1e-3).all():
+        return depth, K                          # points behind the camera: keep everything
+    u, v = points[:, 0] / z * K.fx + K.cx, points[:, 1] / z * K.fy + K.cy
+    pad = margin_m / max(float(z.min()) - margin_m, 1e-3) * max(K.fx, K.fy) + 2
+    x0, x1 = int(np.clip(np.floor(u.min() - pad), 0, K.width)), int(np.clip(np.ceil(u.max() + pad) + 1, 0, K.width))
+    y0, y1 = int(np.clip(np.floor(v.min() - pad), 0, K.height)), int(np.clip(np.ceil(v.max() + pad) + 1, 0, K.height))
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return depth[:0, :0], K
+    return depth[y0:y1, x0:x1], Intrinsics(x1 - x0, y1 - y0, K.fx, K.fy, K.cx - x0, K.cy - y0, K.distortion)
 
 
 def fused_depth(root: Path, views: list[dict], view_to_frame: list[np.ndarray], near: Surface,
@@ -85,9 +103,11 @@ def fused_depth(root: Path, views: list[dict], view_to_frame: list[np.ndarray], 
     per-view counts."""
     vs, ts, counts, offset = [], [], [], 0
     for v, to_frame in zip(views, view_to_frame):
+        to_frame = np.asarray(to_frame, np.float64)
         depth, K = read_depth(root, v)
+        depth, K = _crop_to(depth, K, rigid.apply(np.linalg.inv(to_frame), near.vertices), crop_m)
         p, t = depth_mesh(depth, K, max_jump)
-        p = rigid.apply(np.asarray(to_frame, np.float64), p)
+        p = rigid.apply(to_frame, p)
         p, t = crop_near(p, t, near, crop_m)
         counts.append({"group": v["group"], "vertices": int(len(p)), "triangles": int(len(t))})
         vs.append(p), ts.append(t + offset)

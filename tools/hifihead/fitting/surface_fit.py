@@ -83,6 +83,29 @@ def _basis_rows(Bt: np.ndarray, corners: np.ndarray, bary: np.ndarray, normals: 
     return out
 
 
+def _closest_over_groups(surfaces: list[Surface | None], D: np.ndarray, Y: np.ndarray):
+    """Closest data point of each query (M, 3) over all groups, each queried in its own frame
+    and moved by its correction D[g]: distance (M,), point (M, 3), normal (M, 3), on_boundary
+    (M,), group (M,)."""
+    best = None
+    for g, surf in enumerate(surfaces):
+        if surf is None:                         # a group with no data
+            continue
+        cg = surf.closest(rigid.apply(np.linalg.inv(D[g]), Y))
+        q, nrm = rigid.apply(D[g], cg.points), cg.normal @ D[g, :3, :3].T
+        if best is None:
+            best = [cg.distance, q, nrm, cg.on_boundary, np.full(len(Y), g)]
+            continue
+        better = cg.distance < best[0]
+        best[0] = np.where(better, cg.distance, best[0])
+        best[1][better], best[2][better] = q[better], nrm[better]
+        best[3] = np.where(better, cg.on_boundary, best[3])
+        best[4][better] = g
+    if best is None:
+        raise ValueError("the target has no surface")
+    return tuple(best)
+
+
 def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Target, transform: np.ndarray,
         coefficients: np.ndarray, *, iterations: int = 30, sigma_m: float = 0.0005,
         prior: np.ndarray | None = None, max_distance: float = 0.01, l1_delta_m: float = 1e-4,
@@ -129,24 +152,8 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
             Gn = np.einsum("mij,mj->mi", D[grp, :3, :3], Gn0)
         else:
             G, Gn = G0, Gn0
-        # model -> data: the closest point over all groups (queried in each group's own frame)
-        best = None
-        for g, surf in enumerate(target.surfaces):
-            if surf is None:                     # a group with no data
-                continue
-            Dinv = np.linalg.inv(D[g])
-            cg = surf.closest(rigid.apply(Dinv, Y))
-            q = rigid.apply(D[g], cg.points)
-            ng_ = cg.normal @ D[g, :3, :3].T
-            if best is None:
-                best = [cg.distance, q, ng_, cg.on_boundary, np.zeros(len(Y), np.int64)]
-            else:
-                better = cg.distance < best[0]
-                best[0] = np.where(better, cg.distance, best[0])
-                best[1][better], best[2][better] = q[better], ng_[better]
-                best[3] = np.where(better, cg.on_boundary, best[3])
-                best[4][better] = g
-        dist1, q1, nrm1, bnd1, g1 = best
+        # model -> data
+        dist1, q1, nrm1, bnd1, g1 = _closest_over_groups(target.surfaces, D, Y)
         keep = (dist1 <= max_distance) & ~bnd1
         n1, q1, g1 = nrm1[keep], q1[keep], g1[keep]
         J1 = np.zeros((len(n1), npar))
