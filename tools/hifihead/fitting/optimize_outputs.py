@@ -57,26 +57,39 @@ def _dots(img: np.ndarray, pts: np.ndarray, colour: tuple[int, int, int], r: int
         cv2.circle(img, (int(round(x)), int(round(y))), r, colour, -1, lineType=cv2.LINE_AA)
 
 
-def plot_losses(history: dict[str, list[float]], path: Path) -> None:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def plot_losses(history: dict[str, list[float]], path: Path, panel: tuple[int, int] = (256, 192)) -> None:
+    """Small multiples of the loss curves (one panel per term that is ever non-zero), drawn
+    with OpenCV: matplotlib's import and savefig cost ~1.7 s, most of the stage's output time.
+    Each panel: the curve over the iterations, its first / min / last values, the y range."""
     keys = [k for k, v in history.items() if np.isfinite(v).any() and np.nanmax(np.abs(v)) > 0]
     n = max(1, len(keys))
     cols = min(4, n)
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.4 * rows), squeeze=False)
-    for ax, k in zip(axes.ravel(), keys):
-        ax.plot(history[k])
-        ax.set_title(k, fontsize=9)
-        ax.set_xlabel("iteration", fontsize=8)
-        ax.tick_params(labelsize=7)
-    for ax in axes.ravel()[len(keys):]:
-        ax.axis("off")
-    fig.tight_layout()
-    fig.savefig(path, dpi=80)
-    plt.close(fig)
+    W, H = panel
+    img = np.full((rows * H, cols * W, 3), 255, np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    for i, k in enumerate(keys):
+        x0, y0 = (i % cols) * W, (i // cols) * H
+        y = np.asarray(history[k], np.float64)
+        ok = np.isfinite(y)
+        lo, hi = float(np.min(y[ok])), float(np.max(y[ok]))
+        span = hi - lo if hi > lo else max(abs(hi), 1e-12)
+        left, right, top, bottom = x0 + 46, x0 + W - 8, y0 + 22, y0 + H - 26
+        cv2.rectangle(img, (left, top), (right, bottom), (160, 160, 160), 1)
+        xs = left + (right - left) * np.arange(len(y)) / max(len(y) - 1, 1)
+        ys = bottom - (bottom - top) * (y - lo) / span
+        pts = np.stack([xs, ys], 1)[ok]
+        if len(pts) > 1:
+            cv2.polylines(img, [np.round(pts * 16).astype(np.int32)], False, (180, 100, 30), 1, cv2.LINE_AA, shift=4)
+        elif len(pts) == 1:
+            cv2.circle(img, tuple(int(v) for v in np.round(pts[0])), 2, (180, 100, 30), -1)
+        cv2.putText(img, k, (x0 + 8, y0 + 15), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{hi:.3g}", (x0 + 2, top + 8), font, 0.32, (90, 90, 90), 1, cv2.LINE_AA)
+        cv2.putText(img, f"{lo:.3g}", (x0 + 2, bottom), font, 0.32, (90, 90, 90), 1, cv2.LINE_AA)
+        first, last = y[ok][0], y[ok][-1]
+        cv2.putText(img, f"iteration 0-{len(y) - 1}: {first:.3g} -> {last:.3g}", (left, y0 + H - 8), font, 0.32,
+                    (60, 60, 60), 1, cv2.LINE_AA)
+    artefacts.write_image(path, img)
 
 
 def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_dir, vdoc, idoc, model, alb, pb, res,
