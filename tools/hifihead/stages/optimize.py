@@ -51,7 +51,9 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     """Fit identity, albedo, per-view lighting and poses to the views in VIEWS (a select-frames
     folder), starting from INIT (a fit-init folder): the paper's RGB, depth, identity and
     landmark losses with shape/albedo regularisation, rendered by a differentiable deferred
-    renderer (CPU; CUDA when available), Adam with lr 0.05 x 0.9 every 10 steps.
+    renderer (CPU; CUDA when available), Adam with lr 0.05 x 0.9 every 10 steps;
+    then a robust Gauss-Newton refinement of identity and pose to the views' fused
+    depth (--set refine.iterations=0 switches it off).
 
     Settings: the defaults (hifihead/fitting/settings.py), then the 'optimize:' section of
     --config, then each --set (e.g. --set weights.identity=0 --set views=front --set
@@ -61,7 +63,8 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
       optimize.json        settings, identity/albedo coefficients, per-view 4x4 poses
                            (model -> upright camera, row-major) and 27 SH values, the
                            reference frame, final losses, SFace cosine input vs render,
-                           timings, notes (schema data_schema/optimize.v1.schema.json)
+                           refinement diagnostics, timings, notes (schema
+                           data_schema/optimize.v1.schema.json)
       mesh.ply             fitted neutral face, model coordinates, metres
       mesh_front.ply/.json the same in the front view's upright camera (score geometry)
       albedo.exr/.png      fitted albedo of UV tile 0 (linear; PNG sRGB)
