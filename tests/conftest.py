@@ -22,6 +22,24 @@ def _network_cache(tmp_path_factory):
     yield
 
 
+def view_landmarks(p3, depth, K) -> dict:
+    """views.json landmark entries of MediaPipe points p3 (478, 3) in a camera with intrinsics
+    K: 2D projections, and 3D points where the depth map sees them (within 5 mm), else None;
+    the Multi-PIE 68 subset through the landmark table."""
+    import numpy as np
+    from hifihead.fitting import landmarks as L
+
+    p2 = K.project(p3)
+    ix = np.clip(np.rint(p2).astype(int), 0, [K.width - 1, K.height - 1])
+    d = depth[ix[:, 1], ix[:, 0]]
+    seen = (d > 0) & (np.abs(d - p3[:, 2]) < 0.005)
+    pts3 = [q.tolist() if s else None for q, s in zip(p3, seen)]
+    pts2 = [q.tolist() for q in p2]
+    sel = L.mediapipe_table()["to_multipie68"]
+    return {"landmarks": {"scheme": "mediapipe478", "points2d": pts2, "points3d": pts3},
+            "multipie68": {"points2d": [pts2[j] for j in sel], "points3d": [pts3[j] for j in sel]}}
+
+
 def shared(*parts: str) -> Path:
     """A file under ../shared/data; skips the test when the shared data is not present."""
     p = SHARED_DATA.joinpath(*parts)

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import view_landmarks
 from hifihead import artefacts
 from hifihead.capture.camera import Intrinsics
 from hifihead.fitting import baselines as B
@@ -42,19 +43,10 @@ def _write_scene(model, V: np.ndarray, out, yaws=(0.0, 28.0)) -> None:
         frag = raycast(rigid.apply(P, V), model.triangles, K)
         (out / "views" / group).mkdir(parents=True)
         artefacts.write_exr(out / "views" / group / "depth.exr", frag.depth)
-        p3 = rigid.apply(P, mp)
-        p2 = K.project(p3)
-        ix = np.clip(np.rint(p2).astype(int), 0, [K.width - 1, K.height - 1])
-        d = frag.depth[ix[:, 1], ix[:, 0]]
-        seen = (d > 0) & (np.abs(d - p3[:, 2]) < 0.005)
-        pts3 = [q.tolist() if s else None for q, s in zip(p3, seen)]
-        pts2 = [q.tolist() for q in p2]
-        sel = table["to_multipie68"]
         views.append({
             "group": group, "frame": i, "color": f"{group}/color.png", "depth": f"{group}/depth.exr",
             "color_intrinsics": K.to_json(), "depth_intrinsics": K.to_json(),
-            "landmarks": {"scheme": "mediapipe478", "points2d": pts2, "points3d": pts3},
-            "multipie68": {"points2d": [pts2[j] for j in sel], "points3d": [pts3[j] for j in sel]},
+            **view_landmarks(rigid.apply(P, mp), frag.depth, K),
             "rough_pose": {"yaw_deg": yaw, "pitch_deg": 0.0, "roll_deg": 0.0, "model_to_camera": P.reshape(-1),
                            "residual_px": 1.0},
             "front_to_view": (P @ np.linalg.inv(front)).reshape(-1),

@@ -7,6 +7,7 @@ import json
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from conftest import view_landmarks
 from hifihead import artefacts
 from hifihead.albedo import model as albedo
 from hifihead.capture.camera import Intrinsics
@@ -215,19 +216,11 @@ def _write_views(model, V, out, rng):
                               np.round(srgb_encode(img.reshape(K.height, K.width, 3)) * 255).astype(np.uint8))
         artefacts.write_exr(out / group / "depth.exr", frag.depth)
         p3 = _apply(P, mp) + rng.normal(0, 0.0005, mp.shape)
-        p2 = K.project(p3)
-        ix = np.clip(np.rint(p2).astype(int), 0, [K.width - 1, K.height - 1])
-        d = frag.depth[ix[:, 1], ix[:, 0]]
-        seen = (d > 0) & (np.abs(d - p3[:, 2]) < 0.005)
-        pts3 = [q.tolist() if s else None for q, s in zip(p3, seen)]
-        pts2 = [q.tolist() for q in p2]
-        sel = table["to_multipie68"]
         F = np.linalg.inv(front_T) if group == "front" else P @ np.linalg.inv(front_T)
         views.append({
             "group": group, "frame": len(views), "color": f"{group}/color.png", "depth": f"{group}/depth.exr",
             "color_intrinsics": K.to_json(), "depth_intrinsics": K.to_json(),
-            "landmarks": {"scheme": "mediapipe478", "points2d": pts2, "points3d": pts3},
-            "multipie68": {"points2d": [pts2[i] for i in sel], "points3d": [pts3[i] for i in sel]},
+            **view_landmarks(p3, frag.depth, K),
             "rough_pose": {"yaw_deg": yaw, "pitch_deg": 0.0, "roll_deg": 0.0, "model_to_camera": P.reshape(-1),
                            "residual_px": 1.0},
             "front_to_view": (np.eye(4) if group == "front" else F).reshape(-1),
