@@ -98,12 +98,15 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     # view b's depth now sits at D_b to_front_b in the front frame: model -> view b follows
     Dv = res.corrections[np.argsort(order)]                           # per view, in the views' order
     new_poses = np.stack([np.linalg.inv(Dv[b] @ tf) @ res.transform for b, tf in enumerate(to_front)])
-    view_moves = [{"group": v["group"], "deg": rigid.rotation_angle_deg(Dv[b]),
-                   "mm": 1e3 * float(np.linalg.norm(rigid.apply(Dv[b], placed.mean(0)[None])[0] - placed.mean(0)))}
+    centre = placed.mean(axis=0)
+
+    def moved_mm(D: np.ndarray) -> float:                               # how far D moves the face centre
+        return 1e3 * float(np.linalg.norm(rigid.apply(D, centre[None])[0] - centre))
+
+    view_moves = [{"group": v["group"], "deg": rigid.rotation_angle_deg(Dv[b]), "mm": moved_mm(Dv[b])}
                   for b, v in enumerate(views) if b != front]
     info = {"iterations": res.iterations, "mean_abs_mm_history": res.history_mm, "pairs": res.pairs,
             "depth_samples": int(len(target.points)), "fused_depth": counts, "view_corrections": view_moves,
-            "correction_deg": rigid.rotation_angle_deg(correction),
-            "correction_mm": 1e3 * float(np.linalg.norm(rigid.apply(correction, placed.mean(0)[None])[0] - placed.mean(0))),
+            "correction_deg": rigid.rotation_angle_deg(correction), "correction_mm": moved_mm(correction),
             "identity_change": float(np.linalg.norm(res.coefficients - identity))}
     return RefineResult(res.coefficients, new_poses, info)

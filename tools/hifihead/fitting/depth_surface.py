@@ -7,6 +7,7 @@ the views into one frame with given view -> frame transforms.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -93,7 +94,7 @@ def _crop_to(depth: np.ndarray, K: Intrinsics, points: np.ndarray, margin_m: flo
     y0, y1 = int(np.clip(np.floor(v.min() - pad), 0, K.height)), int(np.clip(np.ceil(v.max() + pad) + 1, 0, K.height))
     if x1 - x0 < 2 or y1 - y0 < 2:
         return depth[:0, :0], K
-    return depth[y0:y1, x0:x1], Intrinsics(x1 - x0, y1 - y0, K.fx, K.fy, K.cx - x0, K.cy - y0, K.distortion)
+    return depth[y0:y1, x0:x1], dataclasses.replace(K, width=x1 - x0, height=y1 - y0, cx=K.cx - x0, cy=K.cy - y0)
 
 
 def fused_depth(root: Path, views: list[dict], view_to_frame: list[np.ndarray], near: Surface,
