@@ -40,12 +40,33 @@ def view_landmarks(p3, depth, K) -> dict:
             "multipie68": {"points2d": [pts2[j] for j in sel], "points3d": [pts3[j] for j in sel]}}
 
 
+def missing_input(reason: str) -> None:
+    """A test input is absent: under CI (``CI=true``) that is a failure, elsewhere a skip, so a
+    machine without the shared data still runs the rest but CI cannot pass by skipping."""
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        pytest.fail(f"required test input missing under CI: {reason}", pytrace=False)
+    pytest.skip(reason)
+
+
 def shared(*parts: str) -> Path:
-    """A file under ../shared/data; skips the test when the shared data is not present."""
+    """A file under ../shared/data (or $HIFIHEAD_SHARED_DATA); skips the test when it is absent
+    (fails under CI)."""
     p = SHARED_DATA.joinpath(*parts)
     if not p.exists():
-        pytest.skip(f"shared data not found: {p}")
+        missing_input(f"shared data not found: {p}")
     return p
+
+
+def ict_source() -> Path:
+    """ICT-FaceKit as setup finds it: $HIFIHEAD_ICT_FACEKIT, the shared data folder, or the
+    archive ``./run.sh setup`` downloads into data/downloads."""
+    from hifihead.errors import InputError
+    from hifihead.model import ict
+
+    try:
+        return ict.locate_source(REPO)
+    except InputError as e:
+        missing_input(str(e))
 
 
 @pytest.fixture(scope="session")
@@ -53,9 +74,8 @@ def ict_model_dir(tmp_path_factory) -> Path:
     """The ICT model package, imported once per test session from the shared tarball."""
     from hifihead.model import ict
 
-    src = shared("ict-facekit", "ict-facekit-light.tar.xz")
     out = tmp_path_factory.mktemp("models") / "ict"
-    ict.import_ict(src, out)
+    ict.import_ict(ict_source(), out)
     return out
 
 

@@ -401,3 +401,18 @@ def test_refine_runs_after_adam_and_switches_off(ict_model, ict_model_dir, scene
     assert on["final_losses"]["depth"] < off["final_losses"]["depth"]
     nodepth = _run(ict_model, ict_model_dir, root, tmp_path / "nd", iterations=2, weights={"depth": 0.0})
     assert nodepth["refine"] is None
+
+
+def test_identity_loss_that_cannot_load_is_an_error(ict_model_dir, scene, tmp_path, run_cli):
+    """Asked for the identity loss and its network cannot be loaded: exit 2 and nothing
+    written, unless identity_optional says to go on without it (then optimize.json says so)."""
+    root, *_ = scene
+    common = [root / "views", root / "init", "--model", ict_model_dir, "--set", "iterations=1",
+              "--set", "crop_size=64", "--set", "albedo_resolution=64", "--set", "refine.iterations=0",
+              "--set", "identity_network=no-such-network", "--quiet"]
+    r = run_cli("optimize", *common[:2], "--out", tmp_path / "a", *common[2:])
+    assert r.exit_code == 2 and "no-such-network" in r.output and not (tmp_path / "a").exists()
+    r = run_cli("optimize", *common[:2], "--out", tmp_path / "b", *common[2:], "--set", "identity_optional=true")
+    assert r.exit_code == 0, r.output
+    doc = artefacts.read_json(tmp_path / "b" / "optimize.json", "hifihead.optimize/1")
+    assert any("identity loss off" in n for n in doc["notes"])

@@ -639,7 +639,11 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
         try:
             ident = IdentityTerm(front, s.identity_network, device)
         except (ImportError, FileNotFoundError, OSError, KeyError, ValueError, InputError) as e:
-            notes.append(f"identity network {s.identity_network!r} unavailable ({e})")
+            if s.weights.identity > 0 and not s.identity_optional:
+                raise InputError(s.identity_network, f"identity network cannot be loaded ({e}); "
+                                 "--set weights.identity=0 or --set identity_optional=true runs without "
+                                 "the identity loss") from None
+            notes.append(f"identity network {s.identity_network!r} unavailable, identity loss off ({e})")
     t_ident = time.perf_counter() - t_id
     t_setup = time.perf_counter() - t0
     refine_fn = None

@@ -71,6 +71,8 @@ class Settings:
     refresh_every: int = 10              # contour re-match and landmark visibility
     identity_every: int = 30             # identity gradient recomputed every k steps, reused between
     identity_network: str = "sface"
+    identity_optional: bool = False      # true: run without the identity loss (noted in optimize.json)
+                                         # when its network cannot be loaded; false: that is an error
     report_identity: bool = True         # cosine input vs render in optimize.json even without the loss
     expressions: list[str] = field(default_factory=list)   # e.g. [jawOpen, mouthSmile_L, mouthSmile_R]
     shape_components: int | None = None  # None = all of the package's modes
