@@ -416,3 +416,16 @@ def test_identity_loss_that_cannot_load_is_an_error(ict_model_dir, scene, tmp_pa
     assert r.exit_code == 0, r.output
     doc = artefacts.read_json(tmp_path / "b" / "optimize.json", "hifihead.optimize/1")
     assert any("identity loss off" in n for n in doc["notes"])
+
+
+def test_real_sface_network_runs_inside_optimize(ict_model, ict_model_dir, scene, tmp_path):
+    """The shipped SFace network (not a stand-in) through the identity term: features of input
+    and render are compared and its gradient reaches the fit."""
+    root, *_ = scene
+    doc = _run(ict_model, ict_model_dir, root, tmp_path / "out", iterations=3, identity_every=1,
+               identity_network="sface", weights={"identity": 1.0}, report_identity=True)
+    assert not any("unavailable" in n for n in doc["notes"])
+    cos = doc["identity_cosine"]
+    assert cos["init"] is not None and cos["final"] is not None and -1 <= cos["final"] <= 1
+    hist = json.loads((tmp_path / "out" / "losses.json").read_text())["history"]["identity"]
+    assert all(h is not None and 0 <= h <= 4 for h in hist)
