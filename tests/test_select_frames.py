@@ -88,17 +88,27 @@ def test_video_screening_catches_blinks_and_open_mouths(video, video_views):
     assert report["counts"]["by_reason"].get("mouth_open", 0) >= 5
 
 
+def _pose_errors(est: np.ndarray, gt: np.ndarray, point: np.ndarray) -> tuple[float, float]:
+    """Rotation error (deg) of an estimated relative pose and the displacement (m) it gives a
+    point at the face, against the true pose (both 4x4, front camera -> view camera)."""
+    rot = rigid.rotation_angle_deg(est[:3, :3] @ gt[:3, :3].T)
+    return rot, float(np.linalg.norm((est[:3, :3] - gt[:3, :3]) @ point + est[:3, 3] - gt[:3, 3]))
+
+
 def test_video_relative_poses_match_ground_truth(video, video_views):
     _, truth, _ = video
     _, views, _ = video_views
     T = _upright_truth(truth)
     front = views["views"][0]
     assert front["group"] == "front" and np.allclose(np.array(front["front_to_view"]).reshape(4, 4), np.eye(4))
+    centre = T[front["frame"]][:3, 3]            # the head's origin in the front camera
     for v in views["views"][1:]:
         gt = T[v["frame"]] @ np.linalg.inv(T[front["frame"]])
         est = np.array(v["front_to_view"]).reshape(4, 4)
-        assert rigid.rotation_angle_deg(est[:3, :3] @ gt[:3, :3].T) < 2.0, v["group"]
-        assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.005, v["group"]
+        rot, at_face = _pose_errors(est, gt, centre)
+        # achieved: <= 0.25 deg, <= 0.34 mm at the face (ICP off: ~2 deg)
+        assert rot < 0.75, v["group"]
+        assert at_face < 0.001, v["group"]
         assert v["rigidity"]["inlier_fraction"] >= 0.6
 
 
@@ -150,8 +160,9 @@ def test_four_stills(video, ict_model_dir, run_cli):
     for v in views["views"]:
         gt = T[pick[v["group"]]["index"]] @ np.linalg.inv(T[pick["front"]["index"]])
         est = np.array(v["front_to_view"]).reshape(4, 4)
-        assert rigid.rotation_angle_deg(est[:3, :3] @ gt[:3, :3].T) < 2.0
-        assert np.linalg.norm(est[:3, 3] - gt[:3, 3]) < 0.005
+        rot, at_face = _pose_errors(est, gt, T[pick["front"]["index"]][:3, 3])
+        assert rot < 1.2              # achieved: <= 0.46 deg, <= 0.44 mm at the face
+        assert at_face < 0.0012
     assert front["relative_pose_method"] == "identity"
 
 
