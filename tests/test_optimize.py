@@ -172,7 +172,7 @@ def test_loss_decreases_and_geometry_beats_init(ict_model, ict_model_dir, scene,
     err = face_error_mm(ict_model, np.asarray(doc["shape"]["identity"]),
                         np.asarray(front["model_to_camera"]).reshape(4, 4), c_true, poses["front"])
     err0 = _init_error(ict_model, root, c_true, poses)
-    assert err < 0.6 * err0, (err, err0)
+    assert err < 1.3, (err, err0)      # achieved 0.51 mm from 3.80 at fit-init
     # the written mesh is the fit in the front camera frame
     mesh = artefacts.read_ply(tmp_path / "out" / "mesh_front.ply")["vertices"]
     assert mesh.shape == (ict_model.n_vertices, 3)
@@ -204,7 +204,7 @@ def test_depth_only_fit_improves_geometry(ict_model, ict_model_dir, scene, tmp_p
     front = next(v for v in doc["views_used"] if v["group"] == "front")
     err = face_error_mm(ict_model, np.asarray(doc["shape"]["identity"]),
                         np.asarray(front["model_to_camera"]).reshape(4, 4), c_true, poses["front"])
-    assert err < 0.7 * _init_error(ict_model, root, c_true, poses)
+    assert err < 1.5, err              # achieved 0.61 mm from 3.80 at fit-init
 
 
 def test_single_view_and_missing_groups(ict_model, ict_model_dir, scene, tmp_path):
