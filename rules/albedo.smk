@@ -17,6 +17,11 @@ rule albedo_population_shard:
     params:
         first=lambda wc: int(wc.shard) * ALB["shard_size"],
         n=lambda wc: min(ALB["shard_size"], ALB["n_heads"] - int(wc.shard) * ALB["shard_size"]),
+        hifihead=HIFIHEAD,
+        alb_n_heads=ALB["n_heads"],
+        alb_seed=ALB["seed"],
+        alb_resolution=ALB["resolution"],
+        albedo_population=lambda wc, output: str(Path(output[0]).parent.parent),   # POP/.shards/N.done
     log:
         "logs/albedo/population_shard_{shard}.log",
     # ~0.4 s and ~3 MB per head at 512 px, 0.55 GB peak
@@ -27,9 +32,9 @@ rule albedo_population_shard:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth heads --model {input:q} --n {ALB[n_heads]} --seed {ALB[seed]} "
-        "--resolution {ALB[resolution]} --first {params.first} --count {params.n} "
-        "--no-index --out {ALBEDO_POPULATION:q} > {log:q} 2>&1"
+        "{params.hifihead} synth heads --model {input:q} --n {params.alb_n_heads} --seed {params.alb_seed} "
+        "--resolution {params.alb_resolution} --first {params.first} --count {params.n} "
+        "--no-index --out {params.albedo_population:q} > {log:q} 2>&1"
 
 
 rule albedo_population_index:
@@ -38,6 +43,12 @@ rule albedo_population_index:
         shards=expand(f"{ALBEDO_POPULATION}/.shards/{{shard}}.done", shard=range(ALBEDO_SHARDS)),
     output:
         f"{ALBEDO_POPULATION}/dataset.json",
+    params:
+        hifihead=HIFIHEAD,
+        alb_n_heads=ALB["n_heads"],
+        alb_seed=ALB["seed"],
+        alb_resolution=ALB["resolution"],
+        albedo_population=lambda wc, output: str(Path(output[0]).parent),   # POP/dataset.json
     log:
         "logs/albedo/population_index.log",
     threads: 1
@@ -48,8 +59,8 @@ rule albedo_population_index:
         "../envs/hifihead.yaml"
     shell:
         # every subject exists by now: this only checks them and writes the index
-        "{HIFIHEAD} synth heads --model {input.model:q} --n {ALB[n_heads]} --seed {ALB[seed]} "
-        "--resolution {ALB[resolution]} --out {ALBEDO_POPULATION:q} > {log:q} 2>&1"
+        "{params.hifihead} synth heads --model {input.model:q} --n {params.alb_n_heads} --seed {params.alb_seed} "
+        "--resolution {params.alb_resolution} --out {params.albedo_population:q} > {log:q} 2>&1"
 
 
 rule build_albedo:
@@ -57,6 +68,10 @@ rule build_albedo:
         index=rules.albedo_population_index.output[0],
     output:
         model=directory(ALBEDO_DIR),
+    params:
+        hifihead=HIFIHEAD,
+        albedo_population=lambda wc, input: str(Path(input.index).parent),
+        alb_resolution=ALB["resolution"],
     log:
         "logs/albedo/build_albedo.log",
     # the data matrix and the basis: 2 x n_heads x R^2 x 3 float32 (50 heads at 512: 0.3 GB)
@@ -67,5 +82,5 @@ rule build_albedo:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} model build-albedo {ALBEDO_POPULATION:q} --out {output.model:q} "
-        "--resolution {ALB[resolution]} > {log:q} 2>&1"
+        "{params.hifihead} model build-albedo {params.albedo_population:q} --out {output.model:q} "
+        "--resolution {params.alb_resolution} > {log:q} 2>&1"

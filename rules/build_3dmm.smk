@@ -18,6 +18,11 @@ rule population_shard:
         first=lambda wc: int(wc.shard) * B3["shard_size"],
         # the last shard holds the remainder when n_heads is not a multiple of shard_size
         n_subjects=lambda wc: min(B3["shard_size"], B3["n_heads"] - int(wc.shard) * B3["shard_size"]),
+        hifihead=HIFIHEAD,
+        b3_n_heads=B3["n_heads"],
+        b3_seed=B3["seed"],
+        b3_resolution=B3["resolution"],
+        population=lambda wc, output: str(Path(output[0]).parent.parent),   # POP/.shards/N.done
     log:
         f"logs/population/shard_{{shard}}.log",
     threads: 1
@@ -27,9 +32,9 @@ rule population_shard:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth heads --model {input:q} --n {B3[n_heads]} --seed {B3[seed]} "
-        "--resolution {B3[resolution]} --first {params.first} --count {params.n_subjects} "
-        "--no-index --out {POPULATION:q} > {log:q} 2>&1"
+        "{params.hifihead} synth heads --model {input:q} --n {params.b3_n_heads} --seed {params.b3_seed} "
+        "--resolution {params.b3_resolution} --first {params.first} --count {params.n_subjects} "
+        "--no-index --out {params.population:q} > {log:q} 2>&1"
 
 
 rule population_index:
@@ -38,6 +43,12 @@ rule population_index:
         shards=expand(f"{POPULATION}/.shards/{{shard}}.done", shard=range(N_SHARDS)),
     output:
         f"{POPULATION}/dataset.json",
+    params:
+        hifihead=HIFIHEAD,
+        b3_n_heads=B3["n_heads"],
+        b3_seed=B3["seed"],
+        b3_resolution=B3["resolution"],
+        population=lambda wc, output: str(Path(output[0]).parent),   # POP/dataset.json
     log:
         "logs/population/index.log",
     threads: 1
@@ -48,8 +59,8 @@ rule population_index:
         "../envs/hifihead.yaml"
     shell:
         # every subject exists by now: this only checks them and writes the index
-        "{HIFIHEAD} synth heads --model {input.model:q} --n {B3[n_heads]} --seed {B3[seed]} "
-        "--resolution {B3[resolution]} --out {POPULATION:q} > {log:q} 2>&1"
+        "{params.hifihead} synth heads --model {input.model:q} --n {params.b3_n_heads} --seed {params.b3_seed} "
+        "--resolution {params.b3_resolution} --out {params.population:q} > {log:q} 2>&1"
 
 
 rule build_3dmm:
@@ -58,6 +69,11 @@ rule build_3dmm:
         model=MODEL_DIR,
     output:
         basis=directory(B3["out"]),
+    params:
+        hifihead=HIFIHEAD,
+        population=lambda wc, input: str(Path(input.index).parent),
+        b3_n_generated=B3["n_generated"],
+        b3_seed=B3["seed"],
     log:
         "logs/build_3dmm.log",
     threads: 2
@@ -67,5 +83,5 @@ rule build_3dmm:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} build-3dmm {POPULATION:q} --model {input.model:q} --out {output.basis:q} "
-        "--n-generated {B3[n_generated]} --seed {B3[seed]} > {log:q} 2>&1"
+        "{params.hifihead} build-3dmm {params.population:q} --model {input.model:q} --out {output.basis:q} "
+        "--n-generated {params.b3_n_generated} --seed {params.b3_seed} > {log:q} 2>&1"

@@ -1,5 +1,8 @@
-# Shared helpers for the rule files: paths of artefacts and config lookups.
+# Shared helpers of the workflow (paths of artefacts, config lookups, input functions);
+# the files under rules/ hold only rules, as Snakemake's linter asks.
 
+import json
+import shlex
 from pathlib import Path
 
 RESULTS = config["results"]
@@ -19,3 +22,24 @@ def capture_config(name):
 def capture_sources(wildcards):
     src = capture_config(wildcards.capture)["source"]
     return [src] if isinstance(src, str) else list(src)
+
+
+def ict_source():
+    src = config["model"]["ict_source"]
+    if src != "auto":
+        return src
+    from hifihead.model.ict import locate_source
+    return str(locate_source(Path(workflow.basedir)))
+
+
+def optimize_sets(d, prefix=""):
+    """The optimize: mapping as --set KEY=VALUE options (values as JSON, which YAML reads)."""
+    out = []
+    for k, v in d.items():
+        if not prefix and k == "model":
+            continue
+        if isinstance(v, dict) and k != "depth_clip_mm2":
+            out += optimize_sets(v, f"{prefix}{k}.")
+        else:
+            out.append(f"--set {shlex.quote(f'{prefix}{k}={json.dumps(v)}')}")
+    return out

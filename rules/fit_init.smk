@@ -9,6 +9,8 @@ rule fit_init:
         albedo=ALBEDO_DIR,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/fit-init"),
+    params:
+        hifihead=HIFIHEAD,
     log:
         f"logs/{{capture}}/fit_init.log",
     threads: 1
@@ -18,5 +20,5 @@ rule fit_init:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} fit-init {input.views:q} --out {output.fit:q} --model {input.model:q} "
+        "{params.hifihead} fit-init {input.views:q} --out {output.fit:q} --model {input.model:q} "
         "--albedo {input.albedo:q} > {log:q} 2>&1"

@@ -9,6 +9,7 @@ rule ingest:
     params:
         fmt=lambda wc: capture_config(wc.capture).get("format", "auto"),
         rotate=lambda wc: capture_config(wc.capture).get("rotate", "auto"),
+        hifihead=HIFIHEAD,
     log:
         f"logs/{{capture}}/ingest.log",
     threads: 1
@@ -18,5 +19,5 @@ rule ingest:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} ingest {input:q} --out {output.capture:q} --format {params.fmt} "
+        "{params.hifihead} ingest {input:q} --out {output.capture:q} --format {params.fmt} "
         "--rotate {params.rotate} > {log:q} 2>&1"

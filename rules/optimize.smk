@@ -3,23 +3,7 @@
 # the shape basis: the ICT package, or the augmented basis from build-3dmm; every other key
 # is a setting of hifihead/fitting/settings.py, passed as --set KEY=VALUE).
 
-import json
-import shlex
-
 OPT = config.get("optimize", {}) or {}
-
-
-def _optimize_sets(d, prefix=""):
-    """The optimize: mapping as --set KEY=VALUE options (values as JSON, which YAML reads)."""
-    out = []
-    for k, v in d.items():
-        if not prefix and k == "model":
-            continue
-        if isinstance(v, dict) and k != "depth_clip_mm2":
-            out += _optimize_sets(v, f"{prefix}{k}.")
-        else:
-            out.append("--set " + shlex.quote(f"{prefix}{k}={json.dumps(v)}"))
-    return out
 
 
 rule optimize:
@@ -33,7 +17,8 @@ rule optimize:
     log:
         f"logs/{{capture}}/optimize.log",
     params:
-        sets=" ".join(_optimize_sets(OPT)),
+        sets=" ".join(optimize_sets(OPT)),
+        hifihead=HIFIHEAD,
     threads: 1
     resources:
         mem_mb=3000,
@@ -41,5 +26,5 @@ rule optimize:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} optimize {input.views:q} {input.init:q} --out {output.fit:q} --model {input.model:q} "
+        "{params.hifihead} optimize {input.views:q} {input.init:q} --out {output.fit:q} --model {input.model:q} "
         "--albedo {input.albedo:q} {params.sets} --quiet > {log:q} 2>&1"

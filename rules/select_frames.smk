@@ -11,6 +11,7 @@ rule select_frames:
         views=directory(f"{RESULTS}/{{capture}}/views"),
     params:
         settings=lambda wc: json.dumps(config.get("select_frames", {})),
+        hifihead=HIFIHEAD,
     log:
         f"logs/{{capture}}/select_frames.log",
     # landmark detection runs in 2 processes; ~10 s and well under 1 GB for a 240-frame
@@ -22,5 +23,5 @@ rule select_frames:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} select-frames {input.capture:q} --out {output.views:q} --model {input.model:q} "
+        "{params.hifihead} select-frames {input.capture:q} --out {output.views:q} --model {input.model:q} "
         "--settings-json {params.settings:q} --workers {threads} > {log:q} 2>&1"

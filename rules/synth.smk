@@ -13,6 +13,7 @@ rule demo_head:
     params:
         seed=DEMO["seed"],
         resolution=DEMO["resolution"],
+        hifihead=HIFIHEAD,
     log:
         "logs/demo/heads.log",
     threads: 1
@@ -22,7 +23,7 @@ rule demo_head:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth heads --model {input:q} --n 1 --seed {params.seed} "
+        "{params.hifihead} synth heads --model {input:q} --n 1 --seed {params.seed} "
         "--resolution {params.resolution} --out {output.dataset:q} > {log:q} 2>&1"
 
 
@@ -37,6 +38,7 @@ rule demo_capture:
     params:
         frames=DEMO["frames"],
         seed=DEMO["seed"],
+        hifihead=HIFIHEAD,
     log:
         "logs/demo/capture.log",
     threads: 2
@@ -46,6 +48,6 @@ rule demo_capture:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth capture --subject {input.dataset:q}/subjects/0000 --model {input.model:q} "
+        "{params.hifihead} synth capture --subject {input.dataset:q}/subjects/0000 --model {input.model:q} "
         "--out {output.capture:q} --truth {output.truth:q} --r3d {output.r3d:q} --landscape "
         "--frames {params.frames} --seed {params.seed} --workers {threads} > {log:q} 2>&1"
