@@ -19,6 +19,8 @@ include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
 include: "rules/optimize.smk"
 include: "rules/build_3dmm.smk"
+include: "rules/score.smk"
+include: "rules/report.smk"
 
 
 rule all:
@@ -29,3 +31,4 @@ rule all:
         expand(rules.select_frames.output.views, capture=list(config["captures"])),
         expand(rules.fit_init.output.fit, capture=list(config["captures"])),
         expand(rules.optimize.output.fit, capture=list(config["captures"])),
+        expand(rules.report.output.report, capture=list(config["captures"])),

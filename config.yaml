@@ -70,6 +70,7 @@ captures:
     source: data/demo/demo.r3d
     format: auto      # auto | record3d | portrait | hifi3dface-folder | rgbd-folder
     rotate: auto      # auto | 0 | 90 | 180 | 270 (degrees clockwise that turn frames upright)
+    truth: data/demo/truth   # optional: ground truth of a simulated capture (scored in results/demo/score)
 
 # select-frames: the paper's two-stage frame selection (schema: data_schema/config.schema.json).
 # Angles in degrees (yaw > 0: the subject turns to their left; pitch > 0: chin up), lengths in

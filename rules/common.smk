@@ -43,3 +43,21 @@ def optimize_sets(d, prefix=""):
         else:
             out.append(f"--set {shlex.quote(f'{prefix}{k}={json.dumps(v)}')}")
     return out
+
+
+def capture_truth(wildcards):
+    """The capture's ground-truth folder (config captures.NAME.truth), for simulated captures."""
+    return capture_config(wildcards.capture)["truth"]
+
+
+def captures_with_truth():
+    return [c for c, v in config["captures"].items() if v.get("truth")]
+
+
+def report_inputs(wildcards):
+    c = wildcards.capture
+    folders = [rules.ingest.output.capture, rules.select_frames.output.views, rules.fit_init.output.fit,
+               rules.optimize.output.fit]
+    if c in captures_with_truth():
+        folders.append(rules.score_geometry.output.score)
+    return [f.format(capture=c) for f in folders]
