@@ -121,6 +121,18 @@ def test_photo_in_another_orientation_is_turned_to_match(run_cli, tmp_path):
     assert k == original.color_k.rotated(90)
 
 
+def test_corrupt_exif_is_an_error_not_upright(run_cli, tmp_path):
+    """A JPEG whose EXIF cannot be parsed has an unknown orientation: one error line, exit 2,
+    rather than a capture silently taken as upright."""
+    data = photo("jpeg_depth_data.jpg").read_bytes()
+    at = data.index(b"Exif\x00\x00") + 6
+    broken = tmp_path / "broken_exif.jpg"
+    broken.write_bytes(data[:at] + b"QQ" + data[at + 2:])        # the TIFF byte-order mark
+    r = run_cli("ingest", broken, "--out", tmp_path / "cap")
+    assert r.exit_code == 2 and "EXIF" in r.output and "corrupt" in r.output
+    assert not (tmp_path / "cap").exists()
+
+
 def test_rotate_option_overrides(run_cli, tmp_path):
     cap = ingest(run_cli, tmp_path / "cap", photo("jpeg_depth_data.jpg"), "--rotate", "180")
     assert cap.rotation_to_upright == 180

@@ -457,8 +457,13 @@ def _exif_ifd(exif: bytes) -> dict[int, object]:
 
 
 def _exif_rotation(path: Path, exif: bytes) -> int:
-    """Degrees clockwise that turn the stored JPEG upright, from EXIF orientation."""
-    orientation = _exif_ifd(exif).get(0x0112, 1)
+    """Degrees clockwise that turn the stored JPEG upright, from EXIF orientation (no EXIF:
+    stored upright). EXIF that is present but cannot be parsed is an error: reading it as
+    upright would silently turn a sideways photo into a sideways face."""
+    fields = _exif_ifd(exif)
+    if exif and not fields:
+        raise InputError(path, "EXIF block is corrupt, so the photo's orientation is unknown")
+    orientation = fields.get(0x0112, 1)
     if orientation in _EXIF_MIRRORED:
         raise InputError(path, f"EXIF orientation {orientation} mirrors the image; only rotations are supported")
     if orientation not in _EXIF_ROTATION:
