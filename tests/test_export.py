@@ -1,0 +1,308 @@
+"""hifihead export: GLB writer, UV-seam splitting, morph targets, OBJ, head.json, bad input.
+
+The rig stage is not needed: ``make_ict_rig`` builds a rig folder from the ICT model itself
+(neutral = the mean, targets = ICT's expressions under ARKit names with split halves merged,
+tiny synthetic maps, the contract's materials per UV tile). The browser and validator checks
+are in test_export_web.py.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hifihead import artefacts
+from hifihead.export import glb
+from hifihead.export.meshes import MORPH_EPS_M, tangents
+from hifihead.model import ict, package
+
+from conftest import REPO
+
+# ARKit's 52 blendshapes in ARKit's order (ARFaceAnchor.BlendShapeLocation)
+ARKIT = ["eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",
+         "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight",
+         "eyeSquintRight", "eyeWideRight", "jawForward", "jawLeft", "jawRight", "jawOpen", "mouthClose",
+         "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight", "mouthSmileLeft", "mouthSmileRight",
+         "mouthFrownLeft", "mouthFrownRight", "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft",
+         "mouthStretchRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
+         "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+         "mouthUpperUpRight", "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft",
+         "browOuterUpRight", "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft",
+         "noseSneerRight", "tongueOut"]
+# (material, parts, tile, alpha, albedo RGB(A)) of the fixture, per the contract's UV tiles
+MATERIALS = [
+    ("skin", ["face"], 0, "OPAQUE", (200, 150, 125)),
+    ("eyes", ["eyeball_left", "eyeball_right"], 0, "OPAQUE", (235, 235, 230)),
+    ("scalp", ["head_neck", "mouth_socket", "eye_socket_left", "eye_socket_right"], 1, "OPAQUE", (190, 140, 118)),
+    ("gums_tongue", ["gums_tongue"], 2, "OPAQUE", (170, 60, 70)),
+    ("teeth", ["teeth"], 3, "OPAQUE", (240, 235, 215)),
+    ("lacrimal_left", ["lacrimal_left"], 4, "OPAQUE", (220, 130, 130)),
+    ("lacrimal_right", ["lacrimal_right"], 5, "OPAQUE", (220, 130, 130)),
+    ("eyelashes", ["eyelashes_left", "eyelashes_right"], 6, "MASK", (30, 22, 18, 255)),
+]
+REFERENCE = {"group": "front", "frame": 22, "camera": "upright",
+             "model_to_camera": [1, 0, 0, 0.01, 0, -1, 0, 0.02, 0, 0, -1, 0.45, 0, 0, 0, 1]}
+
+
+def ict_targets(model: package.MorphableModel) -> np.ndarray:
+    """(52, N, 3) ARKit targets from ICT's expressions: copied, split halves summed, tongueOut
+    zero (the rig stage authors it; zero here exercises targets that move nothing)."""
+    names = [ict.arkit_name(n) for n in model.expression_names]
+    out = np.zeros((len(ARKIT), model.n_vertices, 3), np.float32)
+    for e, name in enumerate(names):
+        if name is not None:
+            out[ARKIT.index(name)] += model.expressions[e]
+    return out
+
+
+def _texture(size: int, rgba: tuple[int, ...], seed: int) -> np.ndarray:
+    """A small map: the colour with a little deterministic texture (so renders show shading)."""
+    rng = np.random.default_rng(seed)
+    img = np.empty((size, size, len(rgba)), np.uint8)
+    noise = rng.integers(-12, 13, (size, size, 1))
+    img[:] = np.clip(np.array(rgba) + noise * (np.arange(len(rgba)) < 3), 0, 255)
+    return img
+
+
+def make_ict_rig(model_dir: Path, root: Path, size: int = 64, albedo0: Path | None = None) -> Path:
+    """A rig folder (contract layout) of the ICT mean with ICT's expressions; maps of
+    ``size`` pixels (``albedo0``: a real tile-0 albedo PNG instead of the synthetic one)."""
+    model = package.load(model_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    artefacts.write_ply(root / "neutral.ply", model.mean, model.triangles)
+    np.save(root / "targets.npy", ict_targets(model))
+    tex = root / "textures"
+    tex.mkdir(exist_ok=True)
+    flat = np.zeros((size, size, 3), np.uint8)
+    flat[:] = (128, 128, 255)
+    mats = []
+    for i, (name, parts, tile, alpha, rgba) in enumerate(MATERIALS):
+        albedo = f"textures/{name}_albedo.png"
+        if name == "skin" and albedo0 is not None:
+            shutil.copyfile(albedo0, root / albedo)
+        else:
+            artefacts.write_image(root / albedo, _texture(size, rgba, i))
+        normal = None
+        if alpha == "OPAQUE" and name not in ("eyes",):
+            normal = f"textures/tile{tile}_normal.png"
+            if not (root / normal).exists():
+                artefacts.write_image(root / normal, flat)
+        mats.append({"name": name, "parts": parts, "tile": tile, "albedo": albedo, "normal": normal, "alpha": alpha})
+    table = {}
+    for n in ARKIT:
+        src = [e for e in model.expression_names if ict.arkit_name(e) == n]
+        table[n] = {"ict": src or None, "how": "authored" if not src else ("merged" if len(src) > 1 else "copied")}
+    doc = {"head": "fixture", "model": str(Path(model_dir).resolve()), "method": "ict-additive (test fixture)",
+           "targets": ARKIT, "name_table": table, "reference": REFERENCE, "materials": mats,
+           "metrics": {}, "timings": {}}
+    artefacts.write_json(root / "rig.json", {"format": "hifihead.rig/1", **doc})
+    return root
+
+
+@pytest.fixture(scope="session")
+def ict_rig(ict_model_dir, tmp_path_factory) -> Path:
+    return make_ict_rig(ict_model_dir, tmp_path_factory.mktemp("rig") / "rig")
+
+
+@pytest.fixture(scope="session")
+def exported(ict_rig, tmp_path_factory, run_cli_session) -> Path:
+    _need_three()
+    out = tmp_path_factory.mktemp("export") / "export"
+    r = run_cli_session("export", ict_rig, "--out", out)
+    assert r.exit_code == 0, r.output
+    return out
+
+
+@pytest.fixture(scope="session")
+def run_cli_session():
+    from click.testing import CliRunner
+
+    from hifihead.cli import cli
+
+    def run(*args):
+        return CliRunner().invoke(cli, [str(a) for a in args], catch_exceptions=False)
+
+    return run
+
+
+def _need_three():
+    from hifihead.export import web
+
+    if not (web.node_modules() / "three" / "build" / "three.module.js").is_file():
+        pytest.skip(f"three.js not installed in {web.node_modules()} (./run.sh setup runs npm ci)")
+
+
+# --- the GLB writer on its own ------------------------------------------------------------
+
+def test_glb_round_trip_of_dense_sparse_and_empty_accessors():
+    b = glb.GlbBuilder()
+    pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    a_pos = b.accessor(pos, bounds=True)
+    a_idx = b.accessor(np.array([0, 1, 2, 0, 2, 3], np.uint16), glb.ELEMENT_ARRAY_BUFFER)
+    a_sp = b.sparse_vec3(4, np.array([1, 3]), np.array([[0.5, -1, 0], [0, 0, 2]], np.float32))
+    a_zero = b.sparse_vec3(4, np.array([], int), np.zeros((0, 3), np.float32))
+    b.mesh("m", [{"attributes": {"POSITION": a_pos}, "indices": a_idx, "mode": glb.TRIANGLES,
+                  "targets": [{"POSITION": a_sp}, {"POSITION": a_zero}]}], ["up", "none"])
+    data = b.to_bytes()
+    assert len(data) % 4 == 0
+    doc, binary = glb.read_glb(data)
+    assert doc["asset"]["version"] == "2.0" and doc["meshes"][0]["extras"]["targetNames"] == ["up", "none"]
+    np.testing.assert_array_equal(glb.read_accessor(doc, binary, a_pos), pos)
+    np.testing.assert_array_equal(glb.read_accessor(doc, binary, a_idx), [0, 1, 2, 0, 2, 3])
+    sp = glb.read_accessor(doc, binary, a_sp)
+    np.testing.assert_array_equal(sp, [[0, 0, 0], [0.5, -1, 0], [0, 0, 0], [0, 0, 2]])
+    assert doc["accessors"][a_sp]["min"] == [0, -1, 0] and doc["accessors"][a_sp]["max"] == [0.5, 0, 2]
+    assert "bufferView" not in doc["accessors"][a_zero] and "sparse" not in doc["accessors"][a_zero]
+    np.testing.assert_array_equal(glb.read_accessor(doc, binary, a_zero), np.zeros((4, 3)))
+    assert all(v["byteOffset"] % 4 == 0 for v in doc["bufferViews"])
+
+
+def test_tangents_follow_u_and_bitangent_follows_v_up():
+    # a quad in the xy plane, u along +x, v (as stored, up) along +y; glTF stores 1 - v
+    p = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], np.float32)
+    n = np.tile([0, 0, 1], (4, 1)).astype(np.float32)
+    uv_up = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32)
+    tri = np.array([[0, 1, 2], [0, 2, 3]])
+    t = tangents(p, n, np.stack([uv_up[:, 0], 1 - uv_up[:, 1]], 1), tri)
+    np.testing.assert_allclose(t[:, :3], np.tile([1, 0, 0], (4, 1)), atol=1e-6)
+    assert (t[:, 3] == 1).all()                       # cross(n, t) = +y = +v: w = +1
+    mirrored = tangents(p, n, np.stack([1 - uv_up[:, 0], 1 - uv_up[:, 1]], 1), tri)
+    np.testing.assert_allclose(mirrored[:, :3], np.tile([-1, 0, 0], (4, 1)), atol=1e-6)
+    assert (mirrored[:, 3] == -1).all()               # u mirrored: the bitangent sign flips
+
+
+# --- the export of the ICT fixture --------------------------------------------------------
+
+def test_export_writes_a_glb_with_named_meshes_and_targets(exported, ict_model):
+    doc, binary = glb.read_glb((exported / "head.glb").read_bytes())
+    names = [m["name"] for m in doc["meshes"]]
+    assert names == ["head", "eyeball_left", "eyeball_right", "teeth", "gums_tongue", "eyelashes"]
+    for m in doc["meshes"]:
+        assert m["extras"]["targetNames"] == ARKIT and len(m["weights"]) == 52
+        assert all(len(p["targets"]) == 52 for p in m["primitives"])
+    head = doc["meshes"][0]
+    assert len(head["primitives"]) == 2                     # UDIM tiles 0 and 1
+    # every material with a normal map has TANGENT; textures embedded as PNG
+    for p in (p for m in doc["meshes"] for p in m["primitives"]):
+        mat = doc["materials"][p["material"]]
+        assert ("TANGENT" in p["attributes"]) == ("normalTexture" in mat)
+        uv = glb.read_accessor(doc, binary, p["attributes"]["TEXCOORD_0"])
+        assert uv.min() >= 0 and uv.max() <= 1              # u - tile, 1 - v
+    assert all(im["mimeType"] == "image/png" for im in doc["images"])
+    # the seams were split: more vertices than the rig's exported ones, as many as unique (vertex, uv) pairs
+    m = ict_model
+    face = np.isin(m.triangle_part, [m.part_names.index(p) for p in ("face", "head_neck", "mouth_socket",
+                                                                      "eye_socket_left", "eye_socket_right")])
+    tile = np.floor(m.uv[m.triangle_uv[face], 0].mean(1))
+    pairs = sum(len(np.unique(m.triangles[face][tile == t].ravel() * len(m.uv) + m.triangle_uv[face][tile == t].ravel()))
+                for t in (0, 1))
+    n_head = sum(doc["accessors"][p["attributes"]["POSITION"]]["count"] for p in head["primitives"])
+    assert n_head == pairs > len(np.unique(m.triangles[face]))
+
+
+def test_morph_offsets_follow_the_split_and_drop_only_invisible_ones(exported, ict_rig, ict_model):
+    doc, binary = glb.read_glb((exported / "head.glb").read_bytes())
+    targets = np.load(ict_rig / "targets.npy")
+    mean = ict_model.mean
+    head = doc["meshes"][0]
+    k = ARKIT.index("jawOpen")
+    for prim in head["primitives"]:
+        pos = glb.read_accessor(doc, binary, prim["attributes"]["POSITION"])
+        delta = glb.read_accessor(doc, binary, prim["targets"][k]["POSITION"])
+        # identify each split vertex's rig vertex by its position (the mean's vertices are distinct)
+        from scipy.spatial import cKDTree
+        d, idx = cKDTree(mean).query(pos)
+        assert d.max() < 1e-7
+        err = np.linalg.norm(delta - targets[k, idx], axis=1)
+        assert err.max() <= MORPH_EPS_M * 1.0001              # stored exactly or dropped below 0.01 mm
+        assert np.abs(delta).max() > 0.005                    # the jaw really opens (mm-scale offsets kept)
+    # sparse storage: the whole file stays small (fixture maps are tiny)
+    size = (exported / "head.glb").stat().st_size
+    assert size < 12e6, size
+
+
+def test_head_json_obj_and_viewer(exported):
+    doc = artefacts.read_json(exported / "head.json", "hifihead.export/1")
+    assert doc["targets"] == ARKIT
+    assert doc["reference"]["model_to_camera"] == REFERENCE["model_to_camera"]
+    assert doc["reference"]["frame"] == 22 and doc["reference"]["camera"] == "upright"
+    for f in [doc["files"]["glb"], doc["files"]["obj"], doc["files"]["mtl"], doc["files"]["viewer"],
+              *doc["files"]["maps"], *doc["files"]["viewer_support"]]:
+        assert (exported / f).is_file(), f
+    obj = (exported / "head.obj").read_text()
+    lines = obj.splitlines()
+    assert sum(ln.startswith("v ") for ln in lines) == 26719
+    faces = [ln for ln in lines if ln.startswith("f ")]
+    exported_tris = sum(m["triangles"] for m in doc["meshes"])
+    assert len(faces) == exported_tris
+    n_vt = sum(ln.startswith("vt ") for ln in lines)
+    idx = np.array([c.split("/") for ln in faces[::97] for c in ln.split()[1:]], int)
+    assert idx[:, 0].max() <= 26719 and idx[:, 1].max() <= n_vt and idx.min() >= 1
+    mtl = (exported / "head.mtl").read_text()
+    for name in ("skin", "scalp", "teeth", "eyelashes"):
+        assert f"newmtl {name}" in mtl
+    assert "map_d textures/eyelashes_albedo.png" in mtl
+    html = (exported / "viewer.html").read_text()
+    assert "head.glb" in html and "three/three.module.js" in html and "http.server" in html
+
+
+def test_hair_joins_as_a_rigid_mesh(ict_rig, tmp_path, run_cli):
+    _need_three()
+    hair = tmp_path / "hair"
+    hair.mkdir()
+    # a small cap over the scalp: a grid on a sphere above the head
+    th, ph = np.meshgrid(np.linspace(0.2, 1.2, 8), np.linspace(0, 2 * np.pi, 12, endpoint=False), indexing="ij")
+    v = np.stack([0.1 * np.sin(th) * np.cos(ph), 0.05 + 0.1 * np.cos(th), 0.1 * np.sin(th) * np.sin(ph)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(7), np.arange(12), indexing="ij")
+    a, b, c, d = i * 12 + j, i * 12 + (j + 1) % 12, (i + 1) * 12 + j, (i + 1) * 12 + (j + 1) % 12
+    tri = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    uv = np.stack([ph.ravel() / (2 * np.pi), th.ravel() / 1.2], 1)
+    np.savez(hair / "hair.npz", vertices=v.astype(np.float32), normals=(v / np.linalg.norm(v, axis=1, keepdims=True)),
+             uv=uv.astype(np.float32), triangles=tri.astype(np.int32))
+    artefacts.write_image(hair / "hair_albedo.png", np.full((16, 16, 4), (60, 40, 20, 200), np.uint8))
+    (hair / "hair.json").write_text(json.dumps({"format": "hifihead.hair/1", "style": "test-cap"}))
+    out = tmp_path / "export"
+    r = run_cli("export", ict_rig, "--out", out, "--hair", hair)
+    assert r.exit_code == 0, r.output
+    doc, binary = glb.read_glb((out / "head.glb").read_bytes())
+    m = doc["meshes"][-1]
+    assert m["name"] == "hair" and "targets" not in m["primitives"][0] and "extras" not in m
+    assert doc["materials"][m["primitives"][0]["material"]]["alphaMode"] == "MASK"
+    np.testing.assert_allclose(glb.read_accessor(doc, binary, m["primitives"][0]["attributes"]["POSITION"]), v, atol=1e-7)
+    assert "o hair" in (out / "head.obj").read_text()
+
+
+# --- bad input: one error line, exit 2, nothing written ------------------------------------
+
+def _copy_rig(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.mark.parametrize("damage, message", [
+    ("missing", "rig folder not found"),
+    ("targets_shape", "targets.npy: shape (51, 26719, 3), expected (52, 26719, 3)"),
+    ("texture", "texture of material 'teeth' not found"),
+    ("vertices", "vertices, the model"),
+])
+def test_bad_rig_is_one_error_line_and_nothing_written(ict_rig, tmp_path, run_cli, damage, message):
+    rig = tmp_path / "rig"
+    if damage != "missing":
+        _copy_rig(ict_rig, rig)
+    if damage == "targets_shape":
+        np.save(rig / "targets.npy", np.load(rig / "targets.npy")[:51])
+    elif damage == "texture":
+        (rig / "textures" / "teeth_albedo.png").unlink()
+    elif damage == "vertices":
+        mesh = artefacts.read_ply(rig / "neutral.ply")
+        artefacts.write_ply(rig / "neutral.ply", mesh["vertices"][:100])
+    out = tmp_path / "export"
+    r = run_cli("export", rig, "--out", out)
+    assert r.exit_code == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], r.stderr
+    assert not out.exists() and not list(tmp_path.glob(".export*"))
