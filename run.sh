@@ -12,11 +12,16 @@ PY=${HIFIHEAD_PYTHON:-python3.11}
 
 log() { printf '[run.sh] %s\n' "$*" >&2; }
 
-# 1. System packages (Debian): open3d needs libusb at import, OpenCV and Open3D need libGL/libgomp.
+# 1. System packages (Debian): open3d needs libusb at import, OpenCV and Open3D need libGL/libgomp;
+#    the export's viewer and its checks need node/npm (three.js, glTF validator) and chromium.
 system_packages() {
   local need=() pkg
   for pkg in libusb-1.0-0 libgomp1 libgl1 xz-utils curl ca-certificates; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || need+=("$pkg")
+  done
+  # by command: a node from elsewhere (e.g. NodeSource's nodejs, which bundles npm) will do
+  for pkg in nodejs:node npm:npm chromium:chromium; do
+    command -v "${pkg#*:}" >/dev/null || need+=("${pkg%%:*}")
   done
   [ ${#need[@]} -eq 0 ] && return
   command -v apt-get >/dev/null || { log "missing system packages ${need[*]} and no apt-get: install them"; exit 1; }
@@ -47,7 +52,18 @@ ict_facekit() {
   "$VENV/bin/hifihead" model fetch-ict --download-dir "$ROOT/data/downloads" >/dev/null
 }
 
-setup() { system_packages; python_env; ict_facekit; }
+# 4. npm packages (package-lock.json): three.js for the exported viewer, gltf-validator and
+#    puppeteer-core for the export's tests; skipped when node_modules matches the lock.
+node_env() {
+  local stamp="$ROOT/node_modules/.hifihead-stamp" want
+  want=$(sha256sum package-lock.json | cut -c1-16)
+  if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then return; fi
+  log "installing npm packages (npm ci)"
+  npm ci --no-audit --no-fund --loglevel=error >/dev/null
+  echo "$want" > "$stamp"
+}
+
+setup() { system_packages; python_env; ict_facekit; node_env; }
 
 case "${1:-}" in
   setup) setup ;;

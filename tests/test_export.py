@@ -85,7 +85,10 @@ def make_ict_rig(model_dir: Path, root: Path, size: int = 64, albedo0: Path | No
         if name == "skin" and albedo0 is not None:
             shutil.copyfile(albedo0, root / albedo)
         else:
-            artefacts.write_image(root / albedo, _texture(size, rgba, i))
+            img = _texture(size, rgba, i)
+            if len(rgba) == 4:                       # lashes: strands of coverage along u
+                img[:, :, 3] = np.where(np.arange(size) % 4 < 2, 255, 0)[None, :]
+            artefacts.write_image(root / albedo, img)
         normal = None
         if alpha == "OPAQUE" and name not in ("eyes",):
             normal = f"textures/tile{tile}_normal.png"
@@ -250,11 +253,9 @@ def test_head_json_obj_and_viewer(exported):
     assert "head.glb" in html and "three/three.module.js" in html and "http.server" in html
 
 
-def test_hair_joins_as_a_rigid_mesh(ict_rig, tmp_path, run_cli):
-    _need_three()
-    hair = tmp_path / "hair"
-    hair.mkdir()
-    # a small cap over the scalp: a grid on a sphere above the head
+def make_cap_hair(hair: Path) -> np.ndarray:
+    """A hair folder (contract layout) holding a small cap over the scalp; returns its vertices."""
+    hair.mkdir(parents=True, exist_ok=True)
     th, ph = np.meshgrid(np.linspace(0.2, 1.2, 8), np.linspace(0, 2 * np.pi, 12, endpoint=False), indexing="ij")
     v = np.stack([0.1 * np.sin(th) * np.cos(ph), 0.05 + 0.1 * np.cos(th), 0.1 * np.sin(th) * np.sin(ph)], -1).reshape(-1, 3)
     i, j = np.meshgrid(np.arange(7), np.arange(12), indexing="ij")
@@ -265,6 +266,13 @@ def test_hair_joins_as_a_rigid_mesh(ict_rig, tmp_path, run_cli):
              uv=uv.astype(np.float32), triangles=tri.astype(np.int32))
     artefacts.write_image(hair / "hair_albedo.png", np.full((16, 16, 4), (60, 40, 20, 200), np.uint8))
     (hair / "hair.json").write_text(json.dumps({"format": "hifihead.hair/1", "style": "test-cap"}))
+    return v
+
+
+def test_hair_joins_as_a_rigid_mesh(ict_rig, tmp_path, run_cli):
+    _need_three()
+    hair = tmp_path / "hair"
+    v = make_cap_hair(hair)
     out = tmp_path / "export"
     r = run_cli("export", ict_rig, "--out", out, "--hair", hair)
     assert r.exit_code == 0, r.output

@@ -1,0 +1,22 @@
+# export: the rigged head as head.glb (glTF 2.0, morph targets), head.obj/.mtl, head.json and
+# the three.js viewer (hifihead export), from the rig folder. Not in `rule all` until the rig
+# stage lands; hair (rules/hair.smk) joins through `--hair` once it exists.
+
+rule export:
+    input:
+        rig=f"{RESULTS}/{{capture}}/rig",
+        model=MODEL_DIR,
+    output:
+        export=directory(f"{RESULTS}/{{capture}}/export"),
+    log:
+        f"logs/{{capture}}/export.log",
+    params:
+        hifihead=HIFIHEAD,
+    threads: 1
+    resources:
+        mem_mb=1500,
+        runtime=5,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{params.hifihead} export {input.rig:q} --out {output.export:q} --model {input.model:q} > {log:q} 2>&1"
