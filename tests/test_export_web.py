@@ -14,13 +14,12 @@ from hifihead import artefacts
 from hifihead.export import web
 from hifihead.export.gltf import build_glb
 from hifihead.export.meshes import build_meshes
-from hifihead.export.rig_folder import load_hair, load_rig
-from hifihead.model import package
+from hifihead.export.rig_folder import load_rig
 
 from test_export import ARKIT, make_cap_hair, make_ict_rig
 
 BACKGROUND = np.array([0x2B, 0x2F, 0x36])      # the viewer's clear colour
-SIZE = (640, 480)                              # page size; the canvas is the page minus the 250 px panel
+SIZE = (560, 400)                              # page size; the canvas is the page minus the 250 px panel
 
 
 def _skip_without(browser: bool) -> None:
@@ -111,14 +110,14 @@ def test_three_js_shades_the_tangent_frame_as_gltf_defines_it(ict_model_dir, tmp
                 "flipped": [dataclasses.replace(m, primitives=[dataclasses.replace(
                     p, tangents=None if p.tangents is None else p.tangents * np.float32([1, 1, 1, -1])) for p in m.primitives])
                     for m in meshes]}
-    shots = {}
     for name, ms in variants.items():
-        out = tmp_path / name
-        out.mkdir()
-        (out / "head.glb").write_bytes(build_glb(rig, ms)[0])
-        web.write_viewer(out, "head.glb")
-        web.screenshots(out, [{"name": "neutral", "weights": {}}], out, SIZE)
-        shots[name] = artefacts.read_image(out / "neutral.png")[:, :SIZE[0] - 250, :3].astype(np.float64)
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "head.glb").write_bytes(build_glb(rig, ms)[0])
+        web.write_viewer(tmp_path / name, "head.glb")
+    web.screenshots(tmp_path, [{"name": name, "weights": {}, "page": f"{name}/viewer.html"} for name in variants],
+                    tmp_path, SIZE, page="ours/viewer.html")
+    shots = {name: artefacts.read_image(tmp_path / f"{name}.png")[:, :SIZE[0] - 250, :3].astype(np.float64)
+             for name in variants}
     face = np.abs(shots["ours"] - BACKGROUND).sum(axis=2) > 30
     d_derived = np.abs(shots["ours"] - shots["derived"]).sum(axis=2)[face].mean()
     d_flipped = np.abs(shots["ours"] - shots["flipped"]).sum(axis=2)[face].mean()

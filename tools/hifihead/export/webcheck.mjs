@@ -3,7 +3,8 @@
 //       -> the Khronos glTF validator's report (JSON) on stdout
 //   node webcheck.mjs shots CHROMIUM URL OUTDIR SHOTS_JSON [WIDTH HEIGHT]
 //       -> opens URL (the viewer page) in headless Chromium (software WebGL), waits for the
-//          page's `viewer.ready`, then for each {name, weights, points} of SHOTS_JSON sets the
+//          page's `viewer.ready`, then for each {name, weights, points, page} of SHOTS_JSON
+//          (page: another page, relative to the server root, opened first) sets the
 //          blendshape weights, writes OUTDIR/<name>.png and projects `points` (model
 //          coordinates) to page pixels; prints {names, meshes, shots: {name: pixels}, console}
 //          as JSON on stdout.
@@ -28,18 +29,29 @@ if (mode === "validate") {
     args: ["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader", "--disable-gpu-sandbox"],
   });
   const messages = [];
-  try {
-    const page = await browser.newPage();
+  let page = null;
+  // one tab per page, each waited for by polling window.viewer
+  const open = async (target) => {
+    if (page) await page.close();
+    page = await browser.newPage();
     page.on("console", (m) => messages.push({ type: m.type(), text: m.text() }));
     page.on("pageerror", (e) => messages.push({ type: "pageerror", text: String(e) }));
     page.on("requestfailed", (r) => messages.push({ type: "requestfailed", text: r.url() }));
     await page.setViewport({ width: Number(width), height: Number(height) });
-    await page.goto(url, { waitUntil: "load", timeout: 60000 });
-    await page.waitForFunction("window.viewer !== undefined", { timeout: 60000 });
-    const info = await page.evaluate("window.viewer.ready");
+    const response = await page.goto(target, { waitUntil: "load", timeout: 60000 });
+    if (response.status() >= 400) throw new Error(`${target}: HTTP ${response.status()}`);
+    for (let t = 0; !(await page.evaluate("window.viewer !== undefined")); t += 50) {
+      if (t > 60000) throw new Error(`${target}: the viewer did not start within 60 s`);
+      await new Promise((r) => setTimeout(r, 50));
+    }
+    return page.evaluate("window.viewer.ready");
+  };
+  try {
+    const info = await open(url);
     const result = { ...info, shots: {}, console: messages };
     fs.mkdirSync(outdir, { recursive: true });
     for (const shot of shots) {
+      if (shot.page) await open(new URL(shot.page, new URL("/", url)).href);
       const pixels = await page.evaluate((s) => {
         window.viewer.setWeights(s.weights);
         return (s.points || []).map((p) => window.viewer.project(p));
@@ -48,6 +60,9 @@ if (mode === "validate") {
       result.shots[shot.name] = pixels;
     }
     process.stdout.write(JSON.stringify(result));
+  } catch (e) {
+    process.stderr.write("page messages: " + JSON.stringify(messages) + "\n");
+    throw e;
   } finally {
     await browser.close();
   }

@@ -13,7 +13,7 @@ from . import web
 from .gltf import build_glb
 from .meshes import MORPH_EPS_M, build_meshes, unit_normals
 from .obj import write_mtl, write_obj
-from .rig_folder import Hair, Material, Rig
+from .rig_folder import Hair, Material, Rig, load_hair, load_rig
 
 FORMAT = "hifihead.export/1"
 CAMERA_CONVENTION = ("OpenCV camera axes (x right, y down, z forward), metres; 4x4 row-major, "
@@ -32,7 +32,16 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
-def write_export(rig: Rig, out: Path, hair: Hair | None = None) -> dict:
+def export(rig_dir: Path, out: Path, hair_dir: Path | None = None, model_dir: Path | None = None) -> dict:
+    """Load and check the rig (and hair) folder, then write the export folder ``out``;
+    returns head.json's document. InputError before anything is written on bad input."""
+    t0 = time.perf_counter()
+    rig = load_rig(rig_dir, model_dir)
+    hair = load_hair(hair_dir) if hair_dir is not None else None
+    return write_export(rig, out, hair, load_s=time.perf_counter() - t0)
+
+
+def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 0.0) -> dict:
     """Write the export folder ``out`` (replaced whole) and return head.json's document."""
     t0 = time.perf_counter()
     web.three_dir()            # fail before any work when setup has not installed three.js
@@ -81,8 +90,8 @@ def write_export(rig: Rig, out: Path, hair: Hair | None = None) -> dict:
                           "camera": ref.get("camera", "upright"),
                           "model_to_camera": ref.get("model_to_camera"),
                           "convention": CAMERA_CONVENTION},
-            "timings": {"meshes_s": round(t_mesh - t0, 3), "glb_s": round(t_glb - t_mesh, 3),
-                        "files_s": round(t_files - t_glb, 3), "total_s": round(time.perf_counter() - t0, 3)},
+            "timings": {"load_s": round(load_s, 3), "meshes_s": round(t_mesh - t0, 3), "glb_s": round(t_glb - t_mesh, 3),
+                        "files_s": round(t_files - t_glb, 3), "total_s": round(time.perf_counter() - t0 + load_s, 3)},
         }
         artefacts.write_json(tmp / "head.json", doc, FORMAT)
     return doc

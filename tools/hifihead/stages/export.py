@@ -33,11 +33,8 @@ def export(rig: Path, out: Path, hair_dir: Path | None, model_dir: Path | None) 
                       serve DIR (python3 -m http.server 8000 --bind 127.0.0.1) and open
                       http://127.0.0.1:8000/viewer.html
     """
-    from ..export.rig_folder import load_hair, load_rig
-    from ..export.write import write_export
+    from ..export.write import export as write
 
-    head = load_rig(rig, model_dir)
-    hair = load_hair(hair_dir) if hair_dir is not None else None
-    doc = write_export(head, out, hair)
+    doc = write(rig, out, hair_dir, model_dir)
     click.echo(f"export: {out}/head.glb ({doc['glb']['bytes'] / 1e6:.1f} MB, {len(doc['targets'])} targets) "
                f"in {doc['timings']['total_s']:.2f} s", err=True)
