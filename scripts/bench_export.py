@@ -81,16 +81,13 @@ def main() -> None:
                 sys.exit(f"export failed ({p.returncode}):\n{p.stderr}")
             doc = json.loads((out / "head.json").read_text())
             runs.append((wall, doc["timings"], (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)))
-        best_wall = min(runs, key=lambda r: r[0])
-        best_stage = min(runs, key=lambda r: r[1]["total_s"])
+        walls, stage = [r[0] for r in runs], [r[1]["total_s"] for r in runs]
+        fastest, quickest_stage = runs[int(np.argmin(walls))], runs[int(np.argmin(stage))][1]
         g = doc["glb"]
-        print(f"export of the full-size ICT rig (26,719 vertices, 52 targets, 2048 maps): best of {args.runs}")
-        print(f"  wall (whole command) {best_wall[0]:.2f} s  (cpu {best_wall[2]:.2f} s)   all: "
-              + ", ".join(f"{r[0]:.2f}" for r in runs))
-        print(f"  stage total_s        {best_stage[1]['total_s']:.2f} s   all: "
-              + ", ".join(f"{r[1]['total_s']:.2f}" for r in runs))
-        print("  stage breakdown (best stage run): "
-              + ", ".join(f"{k} {v:.2f}" for k, v in best_stage[1].items() if k != "total_s"))
+        print(f"export of the full-size ICT rig (26,719 vertices, 52 targets, 2048 maps), {args.runs} runs:")
+        print(f"  whole command: best {min(walls):.2f} s wall, {fastest[2]:.2f} s cpu; runs {np.round(walls, 2).tolist()}")
+        print(f"  stage total_s: best {min(stage):.2f} s; runs {np.round(stage, 2).tolist()}; best run: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in quickest_stage.items() if k != "total_s"))
         print(f"  head.glb {g['bytes'] / 1e6:.1f} MB: images {g['bytes_images'] / 1e6:.1f} MB, "
               f"geometry + morph targets {(g['bytes'] - g['bytes_images']) / 1e6:.1f} MB; "
               f"head.obj {(out / 'head.obj').stat().st_size / 1e6:.1f} MB")

@@ -56,7 +56,7 @@ def cli() -> None:
     """High-fidelity riggable 3D heads from RGB-D selfies.
 
     Pipeline: ingest -> select-frames -> fit-init -> optimize -> regional-fit -> refine-maps
-    -> complete-head -> rig. Each stage reads and writes files (PLY in metres, EXR, PNG, JSON)
+    -> complete-head -> rig -> export. Each stage reads and writes files (PLY in metres, EXR, PNG, JSON)
     and runs on its own; the Snakefile chains them.
     """
 
