@@ -141,7 +141,7 @@ def _need_three():
 
 # --- the GLB writer on its own ------------------------------------------------------------
 
-def test_glb_round_trip_of_dense_sparse_and_empty_accessors():
+def test_glb_round_trip_of_dense_sparse_and_zero_accessors():
     b = glb.GlbBuilder()
     pos = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
     a_pos = b.accessor(pos, bounds=True)
@@ -159,7 +159,7 @@ def test_glb_round_trip_of_dense_sparse_and_empty_accessors():
     sp = glb.read_accessor(doc, binary, a_sp)
     np.testing.assert_array_equal(sp, [[0, 0, 0], [0.5, -1, 0], [0, 0, 0], [0, 0, 2]])
     assert doc["accessors"][a_sp]["min"] == [0, -1, 0] and doc["accessors"][a_sp]["max"] == [0.5, 0, 2]
-    assert "bufferView" not in doc["accessors"][a_zero] and "sparse" not in doc["accessors"][a_zero]
+    assert doc["accessors"][a_zero]["sparse"]["count"] == 1      # one explicit zero (Assimp reads no buffer-less accessor)
     np.testing.assert_array_equal(glb.read_accessor(doc, binary, a_zero), np.zeros((4, 3)))
     assert all(v["byteOffset"] % 4 == 0 for v in doc["bufferViews"])
 
@@ -251,6 +251,17 @@ def test_head_json_obj_and_viewer(exported):
     assert "map_d textures/eyelashes_albedo.png" in mtl
     html = (exported / "viewer.html").read_text()
     assert "head.glb" in html and "three/three.module.js" in html and "http.server" in html
+
+
+def test_glb_and_obj_open_in_assimp(exported):
+    """Open3D's importer (Assimp) reads both files whole: every triangle, UVs and the maps."""
+    o3d = pytest.importorskip("open3d")
+    doc = artefacts.read_json(exported / "head.json")
+    n_tri = sum(m["triangles"] for m in doc["meshes"])
+    for name in ("head.glb", "head.obj"):
+        mesh = o3d.io.read_triangle_mesh(str(exported / name), True)
+        assert len(mesh.triangles) == n_tri and mesh.has_triangle_uvs(), name
+        assert len(mesh.textures) == len(MATERIALS), name
 
 
 def make_cap_hair(hair: Path) -> np.ndarray:

@@ -1,7 +1,7 @@
 """A small glTF 2.0 binary (GLB) writer: numpy arrays in, one ``.glb`` file out.
 
 Only what a head needs: triangle meshes with POSITION/NORMAL/TANGENT/TEXCOORD_0, morph
-targets (dense, sparse, or all-zero accessors), embedded PNG images, PBR materials, one
+targets (dense or sparse accessors), embedded PNG images, PBR materials, one
 node per mesh in one scene. Every accessor gets its own tightly packed buffer view (no
 byteStride needed), 4-byte aligned as the spec asks; POSITION accessors (morph targets
 included) carry min/max as the spec requires.
@@ -68,21 +68,23 @@ class GlbBuilder:
 
     def sparse_vec3(self, count: int, indices: np.ndarray, values: np.ndarray) -> int:
         """A float32 VEC3 accessor of ``count`` elements, zero except ``values`` (m, 3) at
-        ``indices`` (m,) (strictly increasing); with m = 0, an accessor without buffer view
-        (all zeros by the spec). Carries min/max (it is meant for morph-target POSITION)."""
-        values = np.ascontiguousarray(values, np.float32)
-        acc: dict[str, Any] = {"componentType": 5126, "count": int(count), "type": "VEC3"}
-        full_min = np.zeros(3, np.float32) if len(values) < count else np.full(3, np.inf, np.float32)
-        full_max = np.zeros(3, np.float32) if len(values) < count else np.full(3, -np.inf, np.float32)
-        if len(values):
-            idx = np.ascontiguousarray(indices, np.uint16 if count <= 65535 else np.uint32)
-            acc["sparse"] = {"count": len(values),
-                             "indices": {"bufferView": self.buffer_view(idx.tobytes()),
-                                         "componentType": _COMPONENT[idx.dtype]},
-                             "values": {"bufferView": self.buffer_view(values.tobytes())}}
-            full_min = np.minimum(full_min, values.min(axis=0))
-            full_max = np.maximum(full_max, values.max(axis=0))
-        acc["min"], acc["max"] = full_min.tolist(), full_max.tolist()
+        ``indices`` (m,) (strictly increasing), without a dense buffer view. With m = 0 it
+        stores one explicit zero: the spec's buffer-less all-zero accessor is valid, but
+        Assimp (Open3D, many DCC importers) cannot read it. Carries min/max (it is meant for
+        morph-target POSITION)."""
+        values = np.ascontiguousarray(values, np.float32).reshape(-1, 3)
+        indices = np.asarray(indices).reshape(-1)
+        if not len(values):
+            indices, values = np.zeros(1, np.int64), np.zeros((1, 3), np.float32)
+        idx = np.ascontiguousarray(indices, np.uint16 if count <= 65535 else np.uint32)
+        lo, hi = values.min(axis=0), values.max(axis=0)
+        if len(values) < count:                      # the implicit zeros count too
+            lo, hi = np.minimum(lo, 0), np.maximum(hi, 0)
+        acc = {"componentType": 5126, "count": int(count), "type": "VEC3",
+               "sparse": {"count": len(values),
+                          "indices": {"bufferView": self.buffer_view(idx.tobytes()), "componentType": _COMPONENT[idx.dtype]},
+                          "values": {"bufferView": self.buffer_view(values.tobytes())}},
+               "min": lo.tolist(), "max": hi.tolist()}
         return self._add("accessors", acc)
 
     def image_png(self, data: bytes, name: str) -> int:

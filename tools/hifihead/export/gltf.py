@@ -3,8 +3,8 @@
 Morph targets: every mesh that any target moves carries all K targets (same order, names in
 ``mesh.extras.targetNames``); per primitive and target, the offsets are stored sparse
 (indices + values of the vertices that move) when that is smaller than dense, as a dense
-float32 accessor otherwise, and as a buffer-less all-zero accessor when the target does not
-touch the primitive. Meshes no target moves (the hair) have none.
+float32 accessor otherwise (a target that does not touch the primitive: sparse with one
+explicit zero). Meshes no target moves (the hair) have none.
 """
 
 from __future__ import annotations
