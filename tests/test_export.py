@@ -99,9 +99,13 @@ def make_ict_rig(model_dir: Path, root: Path, size: int = 64, albedo0: Path | No
     for n in ARKIT:
         src = [e for e in model.expression_names if ict.arkit_name(e) == n]
         table[n] = {"ict": src or None, "how": "authored" if not src else ("merged" if len(src) > 1 else "copied")}
-    doc = {"head": "fixture", "model": str(Path(model_dir).resolve()), "method": "ict-additive (test fixture)",
-           "targets": ARKIT, "name_table": table, "reference": REFERENCE, "materials": mats,
-           "metrics": {}, "timings": {}}
+    eyes = {side: model.mean[model.vertex_sets[f"eyeball_{side}"]].mean(axis=0).tolist() for side in ("left", "right")}
+    doc = {"head": "fixture: the ICT mean", "model": str(Path(model_dir).resolve()), "method": "additive",
+           "targets": ARKIT, "name_table": table, "eye_centres": eyes, "jaw_pivot": [0.0, -0.02, -0.03],
+           "reference": REFERENCE, "materials": mats,
+           "metrics": {"lid_gap_mm": {"eyeBlinkLeft": 0.0, "eyeBlinkRight": 0.0}, "lip_gap_mm": {"mouthClose": 0.0},
+                       "self_intersections": {}, "eye_penetration_mm": {}},
+           "timings": {}}
     artefacts.write_json(root / "rig.json", {"format": "hifihead.rig/1", **doc})
     return root
 
@@ -293,6 +297,19 @@ def test_hair_joins_as_a_rigid_mesh(ict_rig, tmp_path, run_cli):
     assert doc["materials"][m["primitives"][0]["material"]]["alphaMode"] == "MASK"
     np.testing.assert_allclose(glb.read_accessor(doc, binary, m["primitives"][0]["attributes"]["POSITION"]), v, atol=1e-7)
     assert "o hair" in (out / "head.obj").read_text()
+
+
+def test_bald_hair_adds_no_mesh(ict_rig, tmp_path, run_cli):
+    _need_three()
+    hair = tmp_path / "hair"
+    make_cap_hair(hair)
+    np.savez(hair / "hair.npz", vertices=np.zeros((0, 3), np.float32), normals=np.zeros((0, 3), np.float32),
+             uv=np.zeros((0, 2), np.float32), triangles=np.zeros((0, 3), np.int32))
+    out = tmp_path / "export"
+    assert run_cli("export", ict_rig, "--out", out, "--hair", hair).exit_code == 0
+    doc = artefacts.read_json(out / "head.json", "hifihead.export/1")
+    assert "hair" not in [m["name"] for m in doc["meshes"]] and "bald" in doc["notes"][0]
+    assert "hair" not in [m["name"] for m in glb.read_glb((out / "head.glb").read_bytes())[0]["meshes"]]
 
 
 # --- bad input: one error line, exit 2, nothing written ------------------------------------

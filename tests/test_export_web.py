@@ -29,10 +29,10 @@ def _skip_without(browser: bool) -> None:
 
 
 @pytest.fixture(scope="module")
-def web_export(ict_model_dir, tmp_path_factory, run_cli) -> Path:
-    _skip_without(browser=False)
+def web_export(request, tmp_path_factory, run_cli) -> Path:
+    _skip_without(browser=False)                     # before the (slow) ICT import
     tmp = tmp_path_factory.mktemp("web")
-    rig = make_ict_rig(ict_model_dir, tmp / "rig")
+    rig = make_ict_rig(request.getfixturevalue("ict_model_dir"), tmp / "rig")
     make_cap_hair(tmp / "hair")
     out = tmp / "export"
     r = run_cli("export", rig, "--out", out, "--hair", tmp / "hair")
@@ -64,9 +64,9 @@ def _region(img: np.ndarray, xy, half: int) -> np.ndarray:
     return img[y - half:y + half, x - half:x + half, :3].astype(np.float64)
 
 
-def test_viewer_shows_the_head_and_jaw_open_moves_the_mouth(web_export, ict_model, tmp_path):
+def test_viewer_shows_the_head_and_jaw_open_moves_the_mouth(web_export, request, tmp_path):
     _skip_without(browser=True)
-    lm = ict_model.landmarks()
+    lm = request.getfixturevalue("ict_model").landmarks()
     mouth, forehead = lm[48:68].mean(0), lm[19:25].mean(0) + [0, 0.03, 0]
     points = [mouth.tolist(), forehead.tolist()]
     shots = [{"name": "neutral", "weights": {}, "points": points},
@@ -90,12 +90,12 @@ def test_viewer_shows_the_head_and_jaw_open_moves_the_mouth(web_export, ict_mode
     assert forehead_change < 2, forehead_change
 
 
-def test_three_js_shades_the_tangent_frame_as_gltf_defines_it(ict_model_dir, tmp_path):
+def test_three_js_shades_the_tangent_frame_as_gltf_defines_it(request, tmp_path):
     """A bumpy normal map rendered with our TANGENT attribute looks like three.js's own
     tangent frame (derived from the UVs when TANGENT is absent, glTF's convention), and
     unlike the same with the bitangent sign flipped."""
     _skip_without(browser=True)
-    rig_dir = make_ict_rig(ict_model_dir, tmp_path / "rig", size=256)
+    rig_dir = make_ict_rig(request.getfixturevalue("ict_model_dir"), tmp_path / "rig", size=256)
     # tile-0 normal map: bumps in u and in v (tangent space, +Y = +v up, stored (n + 1) / 2)
     s = (np.arange(256) + 0.5) / 256
     u, v = np.meshgrid(s, 1 - s)

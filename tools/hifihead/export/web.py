@@ -69,7 +69,10 @@ def node() -> str | None:
 
 
 def chromium() -> str | None:
-    return os.environ.get("HIFIHEAD_CHROMIUM") or next(filter(None, map(shutil.which, CHROMIUM_NAMES)), None)
+    """The browser: ``$HIFIHEAD_CHROMIUM`` when set (None if it is not an executable), else on PATH."""
+    if os.environ.get("HIFIHEAD_CHROMIUM"):
+        return shutil.which(os.environ["HIFIHEAD_CHROMIUM"])
+    return next(filter(None, map(shutil.which, CHROMIUM_NAMES)), None)
 
 
 def missing_tools(browser: bool = False) -> str | None:

@@ -38,11 +38,17 @@ def export(rig_dir: Path, out: Path, hair_dir: Path | None = None, model_dir: Pa
     t0 = time.perf_counter()
     rig = load_rig(rig_dir, model_dir)
     hair = load_hair(hair_dir) if hair_dir is not None else None
-    return write_export(rig, out, hair, load_s=time.perf_counter() - t0)
+    notes = []
+    if hair is not None and not len(hair.triangles):
+        notes.append(f"{hair_dir}: no hair mesh (bald): nothing to add")
+        hair = None
+    return write_export(rig, out, hair, load_s=time.perf_counter() - t0, hair_dir=hair_dir, notes=notes)
 
 
-def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 0.0) -> dict:
-    """Write the export folder ``out`` (replaced whole) and return head.json's document."""
+def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 0.0,
+                 hair_dir: Path | None = None, notes: list[str] | None = None) -> dict:
+    """Write the export folder ``out`` (replaced whole) and return head.json's document
+    (``hair_dir``/``notes``: what to record when the hair folder held no mesh)."""
     t0 = time.perf_counter()
     web.three_dir()            # fail before any work when setup has not installed three.js
     meshes = build_meshes(rig)
@@ -76,7 +82,7 @@ def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 
         t_files = time.perf_counter()
         ref = rig.doc["reference"]
         doc = {
-            "rig": str(rig.root), "hair": None if hair is None else str(hair.root),
+            "rig": str(rig.root), "hair": str(hair.root) if hair is not None else (str(hair_dir) if hair_dir else None),
             "units": "m", "frame": "model: x = subject's left, y up, z out of the face (glTF's frame)",
             "files": {"glb": "head.glb", "obj": "head.obj", "mtl": "head.mtl", "maps": maps,
                       "viewer": "viewer.html", "viewer_support": viewer_files[1:]},
@@ -90,6 +96,7 @@ def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 
                           "camera": ref.get("camera", "upright"),
                           "model_to_camera": ref.get("model_to_camera"),
                           "convention": CAMERA_CONVENTION},
+            "notes": notes or [],
             "timings": {"load_s": round(load_s, 3), "meshes_s": round(t_mesh - t0, 3), "glb_s": round(t_glb - t_mesh, 3),
                         "files_s": round(t_files - t_glb, 3), "total_s": round(time.perf_counter() - t0 + load_s, 3)},
         }
