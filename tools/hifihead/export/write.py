@@ -70,7 +70,9 @@ def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 
                     maps.append(f)
             mtl.append((names[i], m, files[0], files[1]))
         if hair is not None:
-            f = f"textures/hair_{hair.albedo.name}"
+            f = f"textures/{hair.albedo.name}"
+            if f in maps:
+                f = f"textures/hair_{hair.albedo.name}"
             _link_or_copy(hair.albedo, tmp / f)
             maps.append(f)
             mtl.append(("hair", Material("hair", ["hair"], 0, hair.albedo, None, "MASK"), f, None))
