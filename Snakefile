@@ -21,6 +21,7 @@ include: "rules/optimize.smk"
 include: "rules/build_3dmm.smk"
 include: "rules/score.smk"
 include: "rules/report.smk"
+include: "rules/export.smk"
 
 
 rule all:
