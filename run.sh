@@ -12,6 +12,26 @@ PY=${HIFIHEAD_PYTHON:-python3.11}
 
 log() { printf '[run.sh] %s\n' "$*" >&2; }
 
+# A run that was killed (SIGKILL, power loss, closed laptop) leaves Snakemake's lock in
+# .snakemake/locks and the next run stops at it. No snakemake of this folder alive on this
+# machine: the lock is stale, remove it (what `snakemake --unlock` is for) and go on. One alive:
+# say which and stop. Jobs it had started rerun (--rerun-incomplete below): every stage writes
+# its outputs atomically, so an "incomplete" output is a complete old one or none.
+stale_lock() {
+  compgen -G ".snakemake/locks/*.lock" >/dev/null || return 0
+  local p alive=()
+  for p in /proc/[0-9]*; do
+    [ "$(readlink "$p/cwd" 2>/dev/null)" = "$ROOT" ] || continue
+    tr '\0' '\n' < "$p/cmdline" 2>/dev/null | head -n 2 | grep -Eq '(^|/)snakemake$' && alive+=("${p#/proc/}")
+  done
+  if [ ${#alive[@]} -gt 0 ]; then
+    log "snakemake is already running in $ROOT (pid ${alive[*]}): wait for it, or stop it (kill ${alive[*]}) and run ./run.sh demo again"
+    exit 1
+  fi
+  log "an earlier run was interrupted and left Snakemake's lock; no snakemake runs here, so removing it (snakemake --unlock)"
+  PATH="$VENV/bin:$PATH" snakemake --unlock --quiet >/dev/null
+}
+
 # 1. System packages (Debian): open3d needs libusb at import, OpenCV and Open3D need libGL/libgomp.
 system_packages() {
   local need=() pkg
@@ -51,7 +71,7 @@ setup() { system_packages; python_env; ict_facekit; }
 
 case "${1:-}" in
   setup) setup ;;
-  demo)  setup; shift; PATH="$VENV/bin:$PATH" snakemake --cores 2 "$@" ;;
+  demo)  setup; stale_lock; shift; PATH="$VENV/bin:$PATH" snakemake --cores 2 --rerun-incomplete "$@" ;;
   test)  setup; shift; PATH="$VENV/bin:$PATH" python -m pytest -q "$@" ;;
   *) echo "usage: ./run.sh demo|test|setup [extra args for snakemake or pytest]" >&2; exit 2 ;;
 esac

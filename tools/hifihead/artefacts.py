@@ -1,4 +1,4 @@
-"""Reading and writing the project's artefacts: JSON, PLY, EXR and PNG/JPEG.
+"""Reading and writing the project's artefacts: JSON, PLY, EXR, PNG/JPEG, NPY/NPZ and bytes.
 
 Conventions (the same for every stage):
 - lengths in metres; camera coordinates follow OpenCV (x right, y down, z forward);
@@ -6,16 +6,24 @@ Conventions (the same for every stage):
 - depth and other float maps are EXR, float32 unless half precision is asked for;
 - every JSON artefact carries a ``format`` field naming its schema in ``data_schema/``;
 - every writer is atomic: it writes to a temporary name beside the target and renames, so a
-  failed stage never leaves a partial file that Snakemake could mistake for a finished one.
+  failed stage never leaves a partial file that Snakemake could mistake for a finished one;
+- a fault of the machine (no space, no permission, a read-only file system, a file in the way)
+  while writing, or renaming, raises ``OutputError(path, reason)``, the path as the user will
+  look for it and the operating system's words: one ``error:`` line from the CLI, exit 2;
+- the same inputs give byte-identical files (no timestamps in EXR headers or zip entries).
+See docs/faults.md.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
+import re
 import shutil
 import tempfile
+import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -25,7 +33,7 @@ import numpy as np
 import OpenImageIO as oiio
 from plyfile import PlyData, PlyElement
 
-from .errors import InputError
+from .errors import InputError, Interrupted, OutputError, interrupts_deferred
 from .schemas import validate_format
 
 # mkstemp/mkdtemp create private (0600/0700) entries; finished artefacts get the usual mode.
@@ -34,42 +42,214 @@ os.umask(_UMASK)
 
 
 # --- atomic outputs -------------------------------------------------------------------------
+#
+# A temporary output is named after its target and this process (``.NAME.PID.XXXXXXXX.tmp``
+# for a folder, ``.STEM.PID.XXXXXXXX.tmpSUFFIX`` for a file), so one left behind by a process
+# that was killed outright (SIGKILL, power loss) is recognised and removed by the next write of
+# the same target. Every OSError about a temporary output becomes an OutputError naming the
+# path the user will look for, with the operating system's reason.
+
+# errors of a write that name no file (a full disk seen by write(), not by open())
+_WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO}
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
+
+
+def _remove_stale_temporaries(parent: Path, prefix: str, suffix: str) -> None:
+    """Remove ``parent/PREFIX.PID.XXXXXXXX<suffix>`` entries whose process is gone (this machine's
+    process table: a folder written from several machines at once is not supported)."""
+    pattern = re.compile(rf"{re.escape(prefix)}\.(\d+)\.[a-z0-9_]{{8}}{re.escape(suffix)}")
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return
+    for name in names:
+        m = pattern.fullmatch(name)
+        if m and int(m.group(1)) != os.getpid() and not _pid_alive(int(m.group(1))):
+            stale = parent / name
+            if stale.is_dir() and not stale.is_symlink():
+                shutil.rmtree(stale, ignore_errors=True)
+            else:
+                with contextlib.suppress(OSError):
+                    stale.unlink()
+
+
+def _cannot_create(path: Path, e: OSError) -> OutputError:
+    """The OutputError for a target whose temporary output cannot even be created."""
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        return OutputError(path, f"cannot create it: {ancestor} is a file, not a folder")
+    where = Path(os.fsdecode(e.filename)).parent if e.filename else path.parent
+    return OutputError(path, f"cannot create it in {where}: {e.strerror or e}")
+
+
+def _start_output(path: Path, prefix: str, suffix: str, make) -> Path:
+    """Create the temporary output for ``path`` with ``make(prefix=, suffix=, dir=)``."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temporaries(path.parent, prefix, suffix)
+        return Path(make(prefix=f"{prefix}.{os.getpid()}.", suffix=suffix, dir=path.parent))
+    except OSError as e:
+        raise _cannot_create(path, e) from None
+
+
+def _under(p: Path, root: Path) -> Path | None:
+    """``p`` relative to ``root``, or None when it is not inside it."""
+    try:
+        return p.relative_to(root)
+    except ValueError:
+        return None
+
+
+def _as_output_error(e: BaseException, tmp: Path, path: Path) -> BaseException:
+    """The exception to raise for ``e`` from inside the temporary output ``tmp`` of ``path``:
+    an OSError about ``tmp`` (or a write fault naming no file) becomes an OutputError, an
+    OutputError or InputError naming something inside ``tmp`` is renamed to the final path;
+    anything else (an input that cannot be read, a bug) is returned unchanged."""
+    if isinstance(e, (OutputError, InputError)) and e.path is not None:
+        rel = _under(e.path, tmp)
+        if rel is not None:
+            return type(e)(path / rel if rel.parts else path, e.problem)
+        return e
+    if not isinstance(e, OSError):
+        return e
+    if e.errno is None and e.filename is None:
+        # numpy's tofile (np.save to a file) reports a short write without errno: ask the OS
+        cause = _write_fault(tmp / ".probe" if tmp.is_dir() else tmp, 1 << 20)
+        return OutputError(path, f"cannot write it: {cause}") if cause else e
+    if e.filename is not None:
+        rel = _under(Path(os.fsdecode(e.filename)), tmp)
+        if rel is None:
+            return e
+        where = path / rel if rel.parts else path
+    elif e.errno in _WRITE_ERRNOS:
+        where = path
+    else:
+        return e
+    return OutputError(where, f"cannot write it: {e.strerror or e}")
+
+
+def _remove(p: Path) -> None:
+    """Remove a file, a link or a whole folder, ignoring what is already gone."""
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        with contextlib.suppress(OSError):
+            p.unlink()
+
+
+def _finish_output(tmp: Path, path: Path, mode: int) -> None:
+    """chmod the finished temporary output and rename it to ``path``; a folder replaces an old
+    one whole (moved aside first: a rename cannot replace a non-empty folder)."""
+    try:
+        os.chmod(tmp, mode & ~_UMASK)
+        if tmp.is_dir() and os.path.lexists(path):
+            old = path.with_name(f".{path.name}.{os.getpid()}.previous.tmp")
+            os.replace(path, old)
+            try:
+                os.replace(tmp, path)
+            except OSError:
+                os.replace(old, path)           # keep the previous output where it was
+                raise
+            _remove(old)
+        else:
+            os.replace(tmp, path)
+    except OSError as e:
+        raise OutputError(path, f"cannot move the finished output into place: {e.strerror or e}") from None
+
+
+@contextlib.contextmanager
+def _atomic(path: Path, tmp: Path, mode: int) -> Iterator[Path]:
+    """Yield ``tmp``; rename it to ``path`` on success, remove it whatever happens.
+    Interruptions wait while the target is being replaced or the temporary removed."""
+    finished = False
+    try:
+        yield tmp
+        with interrupts_deferred():
+            _finish_output(tmp, path, mode)
+            finished = True
+    except BaseException as e:
+        if isinstance(e, Interrupted) and not finished:    # name the outermost output only
+            e.outputs[:] = [p for p in e.outputs if _under(p, tmp) is None] + [path]
+        err = _as_output_error(e, tmp, path)
+        if err is e:
+            raise
+        raise err from None
+    finally:
+        if not finished:
+            with interrupts_deferred():
+                _remove(tmp)
+
 
 @contextlib.contextmanager
 def atomic_file(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path`` (same suffix); rename it to ``path`` on success."""
+    """Yield a temporary path beside ``path`` (same suffix); rename it to ``path`` on success.
+
+    OS errors about the temporary file or the rename raise OutputError naming ``path``;
+    the temporary file is removed whatever happens (an interruption included).
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp)
-    try:
-        yield tmp
-        os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    if path.is_dir() and not path.is_symlink():
+        raise OutputError(path, "cannot write it: a folder is in the way")
+    tmp = _start_output(path, f".{path.stem}", f".tmp{path.suffix}", _mkstemp)
+    with _atomic(path, tmp, 0o666) as t:
+        yield t
 
 
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary folder beside ``path``; on success it replaces ``path`` whole."""
+    """Yield a temporary folder beside ``path``; on success it replaces ``path`` whole.
+
+    OS errors about anything written inside it (``np.save`` and ``open()`` included) and about
+    the final rename raise OutputError naming the final path; the temporary folder is removed
+    whatever happens, and an :class:`Interrupted` passing through lists ``path`` in ``outputs``.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
-    try:
-        yield tmp
-        os.chmod(tmp, 0o777 & ~_UMASK)
-        if path.exists():
-            old = path.with_name(f".{path.name}.old-{os.getpid()}")
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
+    if path.exists() and not path.is_dir():
+        raise OutputError(path, "cannot write the folder: a file is in the way (remove it or choose another name)")
+    tmp = _start_output(path, f".{path.name}", ".tmp", tempfile.mkdtemp)
+    with _atomic(path, tmp, 0o777) as t:
+        yield t
+
+
+def _mkstemp(prefix: str, suffix: str, dir: Path) -> str:
+    fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=dir)
+    os.close(fd)
+    return name
+
+
+def write_bytes(path: str | Path, data: bytes | bytearray | memoryview) -> None:
+    """Write encoded bytes (a JPEG as captured, a GLB, a zip) to ``path``, atomically."""
+    with atomic_file(path) as tmp:
+        tmp.write_bytes(data)
+
+
+def write_npy(path: str | Path, array: np.ndarray) -> None:
+    """Write one array as ``.npy`` (``np.load`` reads it), atomically."""
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, np.asanyarray(array), allow_pickle=False)
+
+
+def write_npz(path: str | Path, compress: bool = True, **arrays: np.ndarray) -> None:
+    """Write named arrays as ``.npz`` (``np.load`` reads it), atomically and byte-identically
+    on a rerun: unlike ``np.savez`` the zip entries carry a fixed date, not the time of writing."""
+    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
+    with atomic_file(path) as tmp, zipfile.ZipFile(tmp, "w", method, allowZip64=True) as zf:
+        for name, array in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = method
+            with zf.open(info, "w", force_zip64=True) as f:
+                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
 
 
 # --- JSON -----------------------------------------------------------------------------------
@@ -160,8 +340,7 @@ def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> No
     ok, buf = cv2.imencode(path.suffix, img, params)
     if not ok:
         raise ValueError(f"cannot encode {path.suffix} image of shape {img.shape} {img.dtype}")
-    with atomic_file(path) as tmp:
-        tmp.write_bytes(buf.tobytes())
+    write_bytes(path, buf.tobytes())
 
 
 def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
@@ -178,15 +357,36 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
     spec = oiio.ImageSpec(w, h, c, oiio.HALF if half else oiio.FLOAT)
     spec.channelnames = channels
     spec.attribute("compression", "zip")
+    spec.attribute("DateTime", "")             # else OpenImageIO stamps capDate: reruns would differ
     with atomic_file(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
-        if out is None or not out.open(str(tmp), spec):
-            raise OSError(f"{path}: cannot open EXR for writing: {oiio.geterror()}")
+        if out is None:
+            raise OutputError(path, f"cannot write EXR: {oiio.geterror() or 'no EXR writer'}")
+        if not out.open(str(tmp), spec):
+            raise OutputError(path, f"cannot write EXR: {out.geterror() or oiio.geterror()}")
         # OpenImageIO 3.2 writes a 2-D array's pixels scrambled; (H, W, C) writes them right
         ok = out.write_image(data.reshape(h, w, c))
-        out.close()
+        message = out.geterror()
+        ok = out.close() and ok
+        message = message or out.geterror() or oiio.geterror()
         if not ok:
-            raise OSError(f"{path}: EXR write failed: {oiio.geterror()}")
+            cause = _write_fault(tmp, data.nbytes)
+            message = message.replace(os.path.abspath(tmp), os.path.abspath(path)).strip()
+            raise OutputError(path, f"cannot write EXR: {cause or 'write failed'}"
+                                    + (f" (OpenImageIO: {message})" if message else ""))
+
+
+def _write_fault(path: Path, nbytes: int) -> str | None:
+    """The operating system's reason why ``nbytes`` more cannot be written to ``path``, found by
+    trying (OpenImageIO reports a failed write without errno); None if the write succeeds."""
+    try:
+        with open(path, "ab") as f:
+            f.write(bytes(min(nbytes + (1 << 16), 1 << 26)))
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
 
 
 def read_exr(path: str | Path) -> np.ndarray:

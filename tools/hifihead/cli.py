@@ -7,12 +7,14 @@ command does not pay for the libraries of every other stage.
 from __future__ import annotations
 
 import importlib
+import os
+import signal
 import sys
 
 import click
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, Interrupted, OutputError, install_interrupt_handlers
 
 # command name -> (module under hifihead.stages, attribute), in pipeline order
 STAGES = {
@@ -29,8 +31,11 @@ STAGES = {
 
 
 class _Group(click.Group):
-    """Lazy subcommands; InputError becomes one line on stderr and exit status 2 (anything
-    else is a bug and keeps its traceback)."""
+    """Lazy subcommands, and the one place where a stage's failures become one line:
+    InputError/OutputError and any OSError carrying an errno print ``error: PATH: PROBLEM`` and
+    exit 2; SIGINT/SIGTERM/SIGHUP end the stage (its temporary outputs removed) with exit
+    128 + the signal number. Anything else is a bug and keeps its traceback (set HIFIHEAD_DEBUG=1
+    to see the traceback of the others too)."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(STAGES)
@@ -42,11 +47,31 @@ class _Group(click.Group):
         return getattr(importlib.import_module(f".stages.{module}", __package__), attr)
 
     def invoke(self, ctx: click.Context):
+        restore_signals = install_interrupt_handlers()
         try:
             return super().invoke(ctx)
-        except InputError as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
+        except (InputError, OutputError, OSError, Interrupted) as e:
+            if os.environ.get("HIFIHEAD_DEBUG") or (isinstance(e, OSError) and e.errno is None):
+                raise
+            click.echo(_one_line(e, ctx), err=True)
+            sys.exit(128 + e.signum if isinstance(e, Interrupted) else 2)
+        finally:
+            restore_signals()
+
+
+def _one_line(e: BaseException, ctx: click.Context) -> str:
+    """The line printed for a stage that failed with ``e`` (see _Group)."""
+    if isinstance(e, Interrupted):
+        stage = f"hifihead {ctx.invoked_subcommand or ''}".strip()
+        name = signal.Signals(e.signum).name
+        if e.outputs:
+            removed = ", ".join(str(p) for p in dict.fromkeys(e.outputs))
+            return f"interrupted: {stage} stopped by {name}; {removed} not written (temporary files removed)"
+        return f"interrupted: {stage} stopped by {name}"
+    if isinstance(e, OSError):
+        names = " -> ".join(os.fsdecode(n) for n in (e.filename, e.filename2) if n is not None)
+        return f"error: {names}: {e.strerror}" if names else f"error: {e.strerror}"
+    return f"error: {e}"
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})

@@ -1,7 +1,21 @@
-"""The one exception type that means "the user's input is wrong"."""
+"""The exceptions that end a stage with one line instead of a traceback, and the interruption
+handling every stage shares.
+
+- ``InputError``: the user's input is wrong (missing, unreadable, inconsistent, implausible).
+- ``OutputError``: the machine could not write an output (no space, no permission, a read-only
+  file system, a file in the way). ``artefacts`` raises it for every writer and rename.
+- ``Interrupted``: SIGINT, SIGTERM or SIGHUP arrived (raised by the handler the CLI installs).
+
+The CLI prints the first two as ``error: PATH: PROBLEM`` and exits 2; an interruption exits
+128 + the signal number (130, 143, 129). Any other exception is a bug and keeps its traceback.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import sys
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 
@@ -16,3 +30,69 @@ class InputError(Exception):
         self.path = None if path is None else Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
+
+
+class OutputError(Exception):
+    """An output could not be written: ``path`` is the file or folder as the user will look for
+    it (never a temporary name), ``problem`` says why, with the operating system's words."""
+
+    def __init__(self, path: str | Path, problem: str):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+class Interrupted(BaseException):
+    """A signal stopped the stage. A BaseException, like KeyboardInterrupt, so that an
+    ``except Exception`` in a library does not swallow it; ``outputs`` lists the outputs whose
+    temporary files were removed on the way out (filled in by ``artefacts.atomic_dir``)."""
+
+    def __init__(self, signum: int):
+        self.signum = signum
+        self.outputs: list[Path] = []
+        super().__init__(signal.Signals(signum).name)
+
+
+INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+_deferring = 0
+_pending: int | None = None
+
+
+def _raise_interrupted(signum: int, frame) -> None:
+    global _pending
+    if _deferring:
+        _pending = signum
+        return
+    raise Interrupted(signum)
+
+
+def install_interrupt_handlers() -> Callable[[], None]:
+    """Make SIGINT/SIGTERM/SIGHUP raise :class:`Interrupted` in the main thread, so that
+    ``finally`` blocks (the cleanup of atomic outputs) run; returns a function restoring the
+    previous handlers. Does nothing outside the main thread."""
+    try:
+        previous = {s: signal.signal(s, _raise_interrupted) for s in INTERRUPT_SIGNALS}
+    except ValueError:                          # not the main thread: signals cannot be handled
+        return lambda: None
+
+    def restore() -> None:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+    return restore
+
+
+@contextlib.contextmanager
+def interrupts_deferred() -> Iterator[None]:
+    """Hold an interruption until the block ends (a rename pair, a cleanup), then raise it,
+    unless another exception is already on its way out."""
+    global _deferring, _pending
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+        if not _deferring and _pending is not None:
+            signum, _pending = _pending, None
+            if sys.exc_info()[1] is None:
+                raise Interrupted(signum)

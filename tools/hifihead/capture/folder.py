@@ -116,7 +116,7 @@ class CaptureWriter:
         if isinstance(color, (bytes, bytearray)):
             rel_color = f"color/{name}.jpg"
             shape = artefacts.decode_image(bytes(color), where).shape
-            (self._tmp / rel_color).write_bytes(bytes(color))
+            artefacts.write_bytes(self._tmp / rel_color, bytes(color))
         else:
             rel_color = f"color/{name}.png"
             shape = color.shape
