@@ -149,11 +149,12 @@ def test_every_writer_on_a_full_tmpfs(tmp_path, name):
 
 
 def test_injected_enospc_inside_a_folder_names_the_folder(tmp_path):
-    with pytest.raises(OutputError) as e, artefacts.atomic_dir(tmp_path / "out") as tmp:
+    out = tmp_path / "new" / "parents" / "out"
+    with pytest.raises(OutputError) as e, artefacts.atomic_dir(out) as tmp:
         (tmp / "part").write_bytes(b"x")
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-    assert str(e.value) == f"{tmp_path / 'out'}: cannot write it: No space left on device"
-    assert entries(tmp_path) == []
+    assert str(e.value) == f"{out}: cannot write it: No space left on device"
+    assert entries(tmp_path) == []             # the parents it made are gone too
 
 
 def test_errors_reading_inputs_keep_their_type(tmp_path):
@@ -256,7 +257,7 @@ def test_a_signal_mid_stage_removes_the_partial_output(tmp_path, sig, code):
     output = proc.communicate(timeout=60)[0]
     assert proc.returncode == code, output
     assert output.strip().splitlines() == [
-        f"interrupted: hifihead ingest stopped by {sig.name}; {out} not written (temporary files removed)"]
+        f"interrupted: hifihead ingest stopped by {sig.name}; {out} not written, nothing partial left"]
     assert entries(tmp_path) == ["c.r3d", "cap"] and entries(out) == ["capture.json"]
     assert (out / "capture.json").read_text() == "the previous run's"
 
@@ -271,6 +272,28 @@ def test_a_killed_stage_leaves_nothing_after_the_rerun(run_cli, tmp_path):
     res = run_cli("ingest", tiny_r3d(tmp_path / "d.r3d"), "--out", tmp_path / "cap")
     assert res.exit_code == 0, res.output
     assert entries(tmp_path) == ["c.r3d", "cap", "d.r3d"]
+
+
+POOL_SCRIPT = """
+import os, signal, sys, threading, time
+from hifihead.errors import Interrupted, install_interrupt_handlers
+from hifihead.parallel import process_pool
+install_interrupt_handlers()
+threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGTERM)).start()
+try:
+    with process_pool(2) as pool:
+        list(pool.map(time.sleep, [5.0] * 8))     # 20 s of queued work, 10 s already with the workers
+except Interrupted as e:
+    sys.exit(128 + e.signum)
+"""
+
+
+def test_an_interrupted_pool_stops_at_once():
+    """The workers get the signal too, so the stage does not wait for its queued tasks."""
+    t = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", POOL_SCRIPT], env=ENV, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 143, r.stderr
+    assert time.monotonic() - t < 6.0          # 1 s + start-up (2.5 s measured); waiting: over 10 s
 
 
 def test_interruptions_wait_for_the_end_of_a_deferred_block():

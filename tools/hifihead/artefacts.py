@@ -93,12 +93,45 @@ def _cannot_create(path: Path, e: OSError) -> OutputError:
     return OutputError(path, f"cannot create it in {where}: {e.strerror or e}")
 
 
-def _start_output(path: Path, prefix: str, suffix: str, make) -> Path:
-    """Create the temporary output for ``path`` with ``make(prefix=, suffix=, dir=)``."""
+def _start_output(path: Path, prefix: str, suffix: str, make) -> tuple[Path, list[Path]]:
+    """Create the temporary output for ``path`` with ``make(prefix=, suffix=, dir=)``; returns
+    it and the missing parent folders it created (deepest first), removed again on failure."""
+    created = [p for p in path.parents if not os.path.lexists(p)]
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         _remove_stale_temporaries(path.parent, prefix, suffix)
-        return Path(make(prefix=f"{prefix}.{os.getpid()}.", suffix=suffix, dir=path.parent))
+        return Path(make(prefix=f"{prefix}.{os.getpid()}.", suffix=suffix, dir=path.parent)), created
+    except OSError as e:
+        _remove_empty(created)
+        raise _cannot_create(path, e) from None
+
+
+def _remove_empty(folders: list[Path]) -> None:
+    for folder in folders:
+        try:
+            folder.rmdir()
+        except OSError:                         # not empty (another job writes there) or gone
+            break
+
+
+def _check_no_file_in_the_way(folder: Path) -> None:
+    if os.path.lexists(folder) and not folder.is_dir():
+        raise OutputError(folder, "cannot write the folder: a file is in the way (remove it or choose another name)")
+
+
+def check_output_place(path: str | Path, folder: bool = False) -> None:
+    """Raise the OutputError that writing ``path`` would end in because of where it is: a file
+    in the way of its parent (or of ``path`` itself, a ``folder``), a read-only or unwritable
+    place. Creates nothing that stays (a probe file in the nearest existing folder, removed at
+    once), so a stage can check before hours of work, and bad input still leaves nothing."""
+    path = Path(path)
+    if folder:
+        _check_no_file_in_the_way(path)
+    ancestor = path.parent
+    while not os.path.lexists(ancestor) and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    try:
+        _remove(Path(_mkstemp(prefix=f".{path.name}.{os.getpid()}.", suffix=".tmp", dir=ancestor)))
     except OSError as e:
         raise _cannot_create(path, e) from None
 
@@ -169,9 +202,9 @@ def _finish_output(tmp: Path, path: Path, mode: int) -> None:
 
 
 @contextlib.contextmanager
-def _atomic(path: Path, tmp: Path, mode: int) -> Iterator[Path]:
-    """Yield ``tmp``; rename it to ``path`` on success, remove it whatever happens.
-    Interruptions wait while the target is being replaced or the temporary removed."""
+def _atomic(path: Path, tmp: Path, created: list[Path], mode: int) -> Iterator[Path]:
+    """Yield ``tmp``; rename it to ``path`` on success, else remove it and the parent folders
+    ``created`` for it. Interruptions wait while the target is replaced or the temporary removed."""
     finished = False
     try:
         yield tmp
@@ -189,6 +222,7 @@ def _atomic(path: Path, tmp: Path, mode: int) -> Iterator[Path]:
         if not finished:
             with interrupts_deferred():
                 _remove(tmp)
+                _remove_empty(created)
 
 
 @contextlib.contextmanager
@@ -201,8 +235,8 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
     path = Path(path)
     if path.is_dir() and not path.is_symlink():
         raise OutputError(path, "cannot write it: a folder is in the way")
-    tmp = _start_output(path, f".{path.stem}", f".tmp{path.suffix}", _mkstemp)
-    with _atomic(path, tmp, 0o666) as t:
+    tmp, created = _start_output(path, f".{path.stem}", f".tmp{path.suffix}", _mkstemp)
+    with _atomic(path, tmp, created, 0o666) as t:
         yield t
 
 
@@ -215,10 +249,9 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     whatever happens, and an :class:`Interrupted` passing through lists ``path`` in ``outputs``.
     """
     path = Path(path)
-    if path.exists() and not path.is_dir():
-        raise OutputError(path, "cannot write the folder: a file is in the way (remove it or choose another name)")
-    tmp = _start_output(path, f".{path.name}", ".tmp", tempfile.mkdtemp)
-    with _atomic(path, tmp, 0o777) as t:
+    _check_no_file_in_the_way(path)
+    tmp, created = _start_output(path, f".{path.name}", ".tmp", tempfile.mkdtemp)
+    with _atomic(path, tmp, created, 0o777) as t:
         yield t
 
 

@@ -6,6 +6,7 @@ command does not pay for the libraries of every other stage.
 
 from __future__ import annotations
 
+import functools
 import importlib
 import os
 import signal
@@ -44,7 +45,7 @@ class _Group(click.Group):
         if name not in STAGES:
             return None
         module, attr = STAGES[name]
-        return getattr(importlib.import_module(f".stages.{module}", __package__), attr)
+        return _check_out_first(getattr(importlib.import_module(f".stages.{module}", __package__), attr))
 
     def invoke(self, ctx: click.Context):
         restore_signals = install_interrupt_handlers()
@@ -59,14 +60,43 @@ class _Group(click.Group):
             restore_signals()
 
 
+def _check_out_first(cmd: click.Command) -> click.Command:
+    """Make ``cmd`` (and its subcommands) check its ``--out`` place (always a folder, the
+    project's convention) before doing any work, so an unwritable or blocked output fails in a
+    second, not after the computation."""
+    for sub in getattr(cmd, "commands", {}).values():
+        _check_out_first(sub)
+    if cmd.callback is None or getattr(cmd.callback, "_checks_out", False) \
+            or not any(p.name == "out" for p in cmd.params):
+        return cmd
+    run = cmd.callback
+
+    @functools.wraps(run)
+    def checked(*args, **kwargs):
+        out = kwargs.get("out")
+        if out is not None:
+            from .artefacts import check_output_place   # artefacts imports numpy, cv2, OpenImageIO
+            check_output_place(out, folder=True)
+        try:
+            return run(*args, **kwargs)
+        except Interrupted as e:                        # before any output was begun
+            if out is not None and not e.outputs:
+                e.outputs.append(out)
+            raise
+
+    checked._checks_out = True
+    cmd.callback = checked
+    return cmd
+
+
 def _one_line(e: BaseException, ctx: click.Context) -> str:
     """The line printed for a stage that failed with ``e`` (see _Group)."""
     if isinstance(e, Interrupted):
         stage = f"hifihead {ctx.invoked_subcommand or ''}".strip()
         name = signal.Signals(e.signum).name
         if e.outputs:
-            removed = ", ".join(str(p) for p in dict.fromkeys(e.outputs))
-            return f"interrupted: {stage} stopped by {name}; {removed} not written (temporary files removed)"
+            outputs = ", ".join(str(p) for p in dict.fromkeys(e.outputs))
+            return f"interrupted: {stage} stopped by {name}; {outputs} not written, nothing partial left"
         return f"interrupted: {stage} stopped by {name}"
     if isinstance(e, OSError):
         names = " -> ".join(os.fsdecode(n) for n in (e.filename, e.filename2) if n is not None)

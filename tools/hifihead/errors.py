@@ -13,6 +13,7 @@ The CLI prints the first two as ``error: PATH: PROBLEM`` and exits 2; an interru
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 from collections.abc import Callable, Iterator
@@ -56,10 +57,22 @@ class Interrupted(BaseException):
 INTERRUPT_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 _deferring = 0
 _pending: int | None = None
+_main_pid = os.getpid()
 
 
 def _raise_interrupted(signum: int, frame) -> None:
     global _pending
+    if os.getpid() != _main_pid:
+        # a forked pool worker: die as the signal would, so that the pool breaks at once
+        # instead of finishing every queued task while the stage waits to clean up
+        signal.signal(signum, signal.SIG_DFL)
+        os.kill(os.getpid(), signum)
+        return
+    mp = sys.modules.get("multiprocessing")
+    # SIGTERM, not SIGINT, to workers: a spawned one turns SIGINT into one task's KeyboardInterrupt
+    for child in mp.active_children() if mp else ():
+        with contextlib.suppress(OSError):
+            os.kill(child.pid, signal.SIGTERM)
     if _deferring:
         _pending = signum
         return
@@ -69,7 +82,10 @@ def _raise_interrupted(signum: int, frame) -> None:
 def install_interrupt_handlers() -> Callable[[], None]:
     """Make SIGINT/SIGTERM/SIGHUP raise :class:`Interrupted` in the main thread, so that
     ``finally`` blocks (the cleanup of atomic outputs) run; returns a function restoring the
-    previous handlers. Does nothing outside the main thread."""
+    previous handlers. Does nothing outside the main thread. Worker processes of a pool get the
+    signal too and end at once."""
+    global _main_pid
+    _main_pid = os.getpid()
     try:
         previous = {s: signal.signal(s, _raise_interrupted) for s in INTERRUPT_SIGNALS}
     except ValueError:                          # not the main thread: signals cannot be handled
