@@ -325,11 +325,14 @@ def test_exr_headers_carry_no_timestamp(tmp_path):
     assert "DateTime" not in names and not names & {"Software", "HostComputer", "Artist"}, names
 
 
-def test_npz_is_byte_identical_and_loads(tmp_path):
+def test_zip_based_artefacts_are_byte_identical(tmp_path):
     artefacts.write_npz(tmp_path / "a.npz", x=NOISE, y=np.arange(5))
+    tiny_r3d(tmp_path / "a.r3d")
     time.sleep(2.1)                            # zip dates have two-second resolution
     artefacts.write_npz(tmp_path / "b.npz", x=NOISE, y=np.arange(5))
+    tiny_r3d(tmp_path / "b.r3d")
     assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    assert (tmp_path / "a.r3d").read_bytes() == (tmp_path / "b.r3d").read_bytes()
     with np.load(tmp_path / "a.npz") as z:
         assert np.array_equal(z["x"], NOISE) and np.array_equal(z["y"], np.arange(5))
 

@@ -23,7 +23,6 @@ import os
 import re
 import shutil
 import tempfile
-import zipfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -274,15 +273,10 @@ def write_npy(path: str | Path, array: np.ndarray) -> None:
 
 
 def write_npz(path: str | Path, compress: bool = True, **arrays: np.ndarray) -> None:
-    """Write named arrays as ``.npz`` (``np.load`` reads it), atomically and byte-identically
-    on a rerun: unlike ``np.savez`` the zip entries carry a fixed date, not the time of writing."""
-    method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with atomic_file(path) as tmp, zipfile.ZipFile(tmp, "w", method, allowZip64=True) as zf:
-        for name, array in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.compress_type = method
-            with zf.open(info, "w", force_zip64=True) as f:
-                np.lib.format.write_array(f, np.asanyarray(array), allow_pickle=False)
+    """Write named arrays as ``.npz`` (``np.load`` reads it), atomically. Byte-identical on a
+    rerun: ``np.savez`` dates its zip entries 1980-01-01, not the time of writing."""
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        (np.savez_compressed if compress else np.savez)(f, allow_pickle=False, **arrays)
 
 
 # --- JSON -----------------------------------------------------------------------------------

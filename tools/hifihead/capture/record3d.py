@@ -241,10 +241,10 @@ def write_r3d(path: str | Path, frames: Iterable[tuple], K: np.ndarray | Intrins
             jpeg = color if isinstance(color, (bytes, bytearray)) else _encode_jpeg(color, jpeg_quality)
             h, w = artefacts.decode_image(bytes(jpeg), f"frame {n}").shape[:2]
             _check_size(sizes, n, w=w, h=h, dw=depth.shape[1], dh=depth.shape[0])
-            zf.writestr(f"rgbd/{n}.jpg", bytes(jpeg))
-            zf.writestr(f"rgbd/{n}.depth", lzfse.compress(depth.tobytes()))
+            zf.writestr(_entry(f"rgbd/{n}.jpg"), bytes(jpeg))
+            zf.writestr(_entry(f"rgbd/{n}.depth"), lzfse.compress(depth.tobytes()))
             if len(frame) > 2 and frame[2] is not None:
-                zf.writestr(f"rgbd/{n}.conf", lzfse.compress(np.asarray(frame[2], _CONF_DTYPE).tobytes()))
+                zf.writestr(_entry(f"rgbd/{n}.conf"), lzfse.compress(np.asarray(frame[2], _CONF_DTYPE).tobytes()))
         count = n + 1 if sizes else 0
         identity = [0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0]
         meta: dict[str, Any] = {**sizes, "K": [float(x) for x in k.ravel(order="F")], "fps": fps,
@@ -252,8 +252,15 @@ def write_r3d(path: str | Path, frames: Iterable[tuple], K: np.ndarray | Intrins
                                 "poses": poses if poses is not None else [identity] * count}
         if timestamps is not None:
             meta["frameTimestamps"] = [float(t) for t in timestamps]
-        zf.writestr(METADATA, json.dumps(meta), compress_type=zipfile.ZIP_DEFLATED)
+        zf.writestr(_entry(METADATA), json.dumps(meta), compress_type=zipfile.ZIP_DEFLATED)
     return path
+
+
+def _entry(name: str) -> zipfile.ZipInfo:
+    """A zip entry dated 1980-01-01 (zip's epoch) rather than now, so reruns give the same bytes."""
+    info = zipfile.ZipInfo(name)
+    info.external_attr = 0o600 << 16
+    return info
 
 
 def _encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
