@@ -19,17 +19,21 @@ log() { printf '[run.sh] %s\n' "$*" >&2; }
 # its outputs atomically, so an "incomplete" output is a complete old one or none.
 stale_lock() {
   compgen -G ".snakemake/locks/*.lock" >/dev/null || return 0
-  local p alive=()
+  local p alive=() jobs=()
   for p in /proc/[0-9]*; do
     [ "$(readlink "$p/cwd" 2>/dev/null)" = "$ROOT" ] || continue
-    tr '\0' '\n' < "$p/cmdline" 2>/dev/null | head -n 2 | grep -Eq '(^|/)snakemake$' && alive+=("${p#/proc/}")
+    case "$(tr '\0' '\n' < "$p/cmdline" 2>/dev/null | head -n 2 | sed 's|.*/||' | tr '\n' ' ')" in
+      snakemake\ *|*\ snakemake\ ) alive+=("${p#/proc/}") ;;
+      hifihead\ *|*\ hifihead\ ) jobs+=("${p#/proc/}") ;;
+    esac
   done
   if [ ${#alive[@]} -gt 0 ]; then
     log "snakemake is already running in $ROOT (pid ${alive[*]}): wait for it, or stop it (kill ${alive[*]}) and run ./run.sh demo again"
     exit 1
   fi
   log "an earlier run was interrupted and left Snakemake's lock; no snakemake runs here, so removing it (snakemake --unlock)"
-  PATH="$VENV/bin:$PATH" snakemake --unlock --quiet >/dev/null
+  [ ${#jobs[@]} -eq 0 ] || log "jobs of that run still running (pid ${jobs[*]}) finish on their own; to stop them: kill ${jobs[*]}"
+  PATH="$VENV/bin:$PATH" snakemake --unlock --quiet >/dev/null 2>&1
 }
 
 # 1. System packages (Debian): open3d needs libusb at import, OpenCV and Open3D need libGL/libgomp.

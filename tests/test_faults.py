@@ -376,13 +376,22 @@ def toy_repo(tmp_path):
     return repo, {**os.environ, "HIFIHEAD_VENV": str(venv.parent)}
 
 
-def test_run_sh_demo_removes_a_stale_lock_and_goes_on(toy_repo):
+def test_run_sh_demo_removes_a_stale_lock_and_goes_on(toy_repo, tmp_path):
     repo, env = toy_repo
     if shutil.which("dpkg-query") is None:
         pytest.skip("run.sh's setup checks Debian packages")
-    r = subprocess.run(["./run.sh", "demo", "--quiet"], cwd=repo, env=env, capture_output=True, text=True, timeout=120)
+    orphan = tmp_path / "hifihead"             # a job the killed run had started, still running
+    orphan.write_text("import time\ntime.sleep(60)\n")
+    job = subprocess.Popen([sys.executable, str(orphan), "optimize"], cwd=repo)
+    try:
+        r = subprocess.run(["./run.sh", "demo", "--quiet"], cwd=repo, env=env, capture_output=True, text=True,
+                           timeout=120)
+    finally:
+        job.kill()
+        job.wait()
     assert r.returncode == 0, r.stderr
     assert "left Snakemake's lock" in r.stderr and "snakemake --unlock" in r.stderr
+    assert f"still running (pid {job.pid})" in r.stderr
     assert (repo / "done.txt").read_text() == "done\n"
 
 

@@ -87,7 +87,9 @@ def install_interrupt_handlers() -> Callable[[], None]:
     global _main_pid
     _main_pid = os.getpid()
     try:
-        previous = {s: signal.signal(s, _raise_interrupted) for s in INTERRUPT_SIGNALS}
+        # a signal ignored on purpose stays ignored (nohup, `cmd &` in a script)
+        previous = {s: signal.signal(s, _raise_interrupted) for s in INTERRUPT_SIGNALS
+                    if signal.getsignal(s) != signal.SIG_IGN}
     except ValueError:                          # not the main thread: signals cannot be handled
         return lambda: None
 
