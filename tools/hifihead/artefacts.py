@@ -50,6 +50,8 @@ os.umask(_UMASK)
 
 # errors of a write that name no file (a full disk seen by write(), not by open())
 _WRITE_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.EIO}
+# this process's temporary outputs being written: nothing stale can be inside them
+_OPEN_TEMPORARIES: set[Path] = set()
 
 
 def _pid_alive(pid: int) -> bool:
@@ -98,7 +100,8 @@ def _start_output(path: Path, prefix: str, suffix: str, make) -> tuple[Path, lis
     created = [p for p in path.parents if not os.path.lexists(p)]
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        _remove_stale_temporaries(path.parent, prefix, suffix)
+        if not any(_under(path, t) for t in _OPEN_TEMPORARIES):   # (a listdir per frame otherwise)
+            _remove_stale_temporaries(path.parent, prefix, suffix)
         return Path(make(prefix=f"{prefix}.{os.getpid()}.", suffix=suffix, dir=path.parent)), created
     except OSError as e:
         _remove_empty(created)
@@ -205,6 +208,7 @@ def _atomic(path: Path, tmp: Path, created: list[Path], mode: int) -> Iterator[P
     """Yield ``tmp``; rename it to ``path`` on success, else remove it and the parent folders
     ``created`` for it. Interruptions wait while the target is replaced or the temporary removed."""
     finished = False
+    _OPEN_TEMPORARIES.add(tmp)
     try:
         yield tmp
         with interrupts_deferred():
@@ -218,6 +222,7 @@ def _atomic(path: Path, tmp: Path, created: list[Path], mode: int) -> Iterator[P
             raise
         raise err from None
     finally:
+        _OPEN_TEMPORARIES.discard(tmp)
         if not finished:
             with interrupts_deferred():
                 _remove(tmp)
