@@ -168,14 +168,14 @@ def test_errors_reading_inputs_keep_their_type(tmp_path):
 
 def test_out_under_proc(run_cli, tmp_path):
     src = tiny_r3d(tmp_path / "c.r3d")
-    assert_one_error(run_cli("ingest", src, "--out", "/proc/cap"), "/proc/cap: cannot create it in /proc: ")
+    assert_one_error(run_cli("ingest", src, "--out", "/proc/cap"), "/proc/cap: cannot write it in /proc: ")
 
 
 def test_out_on_a_read_only_place(run_cli, tmp_path):
     src = tiny_r3d(tmp_path / "c.r3d")
     if os.geteuid() == 0:                      # root writes through chmod: a read-only mount
         with mounted_tmpfs(tmp_path / "ro", "ro") as ro:
-            assert_one_error(run_cli("ingest", src, "--out", ro / "cap"), f"{ro / 'cap'}: cannot create it in {ro}: "
+            assert_one_error(run_cli("ingest", src, "--out", ro / "cap"), f"{ro / 'cap'}: cannot write it in {ro}: "
                              "Read-only file system")
             assert_one_error(run_cli("ingest", src, "--out", ro / "a" / "cap"), "Read-only file system")
     else:
@@ -189,7 +189,7 @@ def test_a_file_in_the_way(run_cli, tmp_path):
     src = tiny_r3d(tmp_path / "c.r3d")
     (tmp_path / "afile").write_text("mine")
     assert_one_error(run_cli("ingest", src, "--out", tmp_path / "afile" / "cap"),
-                     "afile/cap: cannot create it: ", "afile is a file, not a folder")
+                     "afile/cap: cannot write it: ", "afile is a file, not a folder")
     assert_one_error(run_cli("ingest", src, "--out", tmp_path / "afile"), "afile: ", "a file is in the way")
     assert (tmp_path / "afile").read_text() == "mine"
     (tmp_path / "folder").mkdir()

@@ -89,9 +89,9 @@ def _cannot_create(path: Path, e: OSError) -> OutputError:
     while not ancestor.exists() and ancestor != ancestor.parent:
         ancestor = ancestor.parent
     if not ancestor.is_dir():
-        return OutputError(path, f"cannot create it: {ancestor} is a file, not a folder")
+        return OutputError(path, f"cannot write it: {ancestor} is a file, not a folder")
     where = Path(os.fsdecode(e.filename)).parent if e.filename else path.parent
-    return OutputError(path, f"cannot create it in {where}: {e.strerror or e}")
+    return OutputError(path, f"cannot write it in {where}: {e.strerror or e}")
 
 
 def _start_output(path: Path, prefix: str, suffix: str, make) -> tuple[Path, list[Path]]:
