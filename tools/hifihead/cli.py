@@ -6,13 +6,16 @@ command does not pay for the libraries of every other stage.
 
 from __future__ import annotations
 
+import functools
 import importlib
+import os
+import signal
 import sys
 
 import click
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, Interrupted, OutputError, install_interrupt_handlers
 
 # command name -> (module under hifihead.stages, attribute), in pipeline order
 STAGES = {
@@ -31,8 +34,11 @@ STAGES = {
 
 
 class _Group(click.Group):
-    """Lazy subcommands; InputError becomes one line on stderr and exit status 2 (anything
-    else is a bug and keeps its traceback)."""
+    """Lazy subcommands, and the one place where a stage's failures become one line:
+    InputError/OutputError and any OSError carrying an errno print ``error: PATH: PROBLEM`` and
+    exit 2; SIGINT/SIGTERM/SIGHUP end the stage (its temporary outputs removed) with exit
+    128 + the signal number. Anything else is a bug and keeps its traceback (set HIFIHEAD_DEBUG=1
+    to see the traceback of the others too)."""
 
     def list_commands(self, ctx: click.Context) -> list[str]:
         return list(STAGES)
@@ -41,14 +47,63 @@ class _Group(click.Group):
         if name not in STAGES:
             return None
         module, attr = STAGES[name]
-        return getattr(importlib.import_module(f".stages.{module}", __package__), attr)
+        return _check_out_first(getattr(importlib.import_module(f".stages.{module}", __package__), attr))
 
     def invoke(self, ctx: click.Context):
+        restore_signals = install_interrupt_handlers()
         try:
             return super().invoke(ctx)
-        except InputError as e:
-            click.echo(f"error: {e}", err=True)
-            sys.exit(2)
+        except (InputError, OutputError, OSError, Interrupted) as e:
+            if os.environ.get("HIFIHEAD_DEBUG") or (isinstance(e, OSError) and e.errno is None):
+                raise
+            click.echo(_one_line(e, ctx), err=True)
+            sys.exit(128 + e.signum if isinstance(e, Interrupted) else 2)
+        finally:
+            restore_signals()
+
+
+def _check_out_first(cmd: click.Command) -> click.Command:
+    """Make ``cmd`` (and its subcommands) check its ``--out`` place (always a folder, the
+    project's convention) before doing any work, so an unwritable or blocked output fails in a
+    second, not after the computation."""
+    for sub in getattr(cmd, "commands", {}).values():
+        _check_out_first(sub)
+    if cmd.callback is None or getattr(cmd.callback, "_checks_out", False) \
+            or not any(p.name == "out" for p in cmd.params):
+        return cmd
+    run = cmd.callback
+
+    @functools.wraps(run)
+    def checked(*args, **kwargs):
+        out = kwargs.get("out")
+        if out is not None:
+            from .artefacts import check_output_place   # artefacts imports numpy, cv2, OpenImageIO
+            check_output_place(out, folder=True)
+        try:
+            return run(*args, **kwargs)
+        except Interrupted as e:                        # before any output was begun
+            if out is not None and not e.outputs:
+                e.outputs.append(out)
+            raise
+
+    checked._checks_out = True
+    cmd.callback = checked
+    return cmd
+
+
+def _one_line(e: BaseException, ctx: click.Context) -> str:
+    """The line printed for a stage that failed with ``e`` (see _Group)."""
+    if isinstance(e, Interrupted):
+        stage = f"hifihead {ctx.invoked_subcommand or ''}".strip()
+        name = signal.Signals(e.signum).name
+        if e.outputs:
+            outputs = ", ".join(str(p) for p in dict.fromkeys(e.outputs))
+            return f"interrupted: {stage} stopped by {name}; {outputs} not written, nothing partial left"
+        return f"interrupted: {stage} stopped by {name}"
+    if isinstance(e, OSError):
+        names = " -> ".join(os.fsdecode(n) for n in (e.filename, e.filename2) if n is not None)
+        return f"error: {names}: {e.strerror}" if names else f"error: {e.strerror}"
+    return f"error: {e}"
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
