@@ -4,6 +4,11 @@
 # Every artefact of a capture goes under RESULTS/<capture name>/<stage>/.
 results: results
 
+# The command the rules run for the hifihead CLI. Empty: the `hifihead` beside the Python that
+# runs Snakemake, by absolute path, so cluster jobs find it without an activated shell (the
+# rules' conda environment's under --sdm conda). Set it where the nodes see the CLI elsewhere.
+hifihead_cli: ""
+
 model:
   # ICT-FaceKit source: a checkout, its FaceXModel/ folder or an archive. "auto" looks at
   # $HIFIHEAD_ICT_FACEKIT, ../shared/data/ict-facekit/, then data/downloads/ (./run.sh setup

@@ -3,6 +3,7 @@
 #   ./run.sh demo    set up, then run the Snakemake DAG on the demo capture
 #   ./run.sh test    set up, then run the whole test suite
 #   ./run.sh setup   set up only
+#   ./run.sh setup-cluster   set up, plus the SLURM executor plugins (requirements-cluster.txt)
 # Idempotent: each step is skipped when its result is already in place.
 set -euo pipefail
 cd "$(dirname "$0")"
@@ -47,11 +48,23 @@ ict_facekit() {
   "$VENV/bin/hifihead" model fetch-ict --download-dir "$ROOT/data/downloads" >/dev/null
 }
 
+# 4. Cluster runs: the executor plugins, held to the pins of the environment (the tests use
+#    them against a throw-away single-node SLURM, see tests/test_slurm.py).
+cluster_env() {
+  local stamp="$VENV/.hifihead-cluster-stamp" want
+  want=$(cat requirements-cluster.txt requirements.lock constraints.txt | sha256sum | cut -c1-16)
+  if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then return; fi
+  log "installing the SLURM executor plugins"
+  "$VENV/bin/python" -m pip install -q -r requirements-cluster.txt -c constraints.txt -c requirements.lock
+  echo "$want" > "$stamp"
+}
+
 setup() { system_packages; python_env; ict_facekit; }
 
 case "${1:-}" in
   setup) setup ;;
+  setup-cluster) setup; cluster_env ;;
   demo)  setup; shift; PATH="$VENV/bin:$PATH" snakemake --cores 2 "$@" ;;
-  test)  setup; shift; PATH="$VENV/bin:$PATH" python -m pytest -q "$@" ;;
-  *) echo "usage: ./run.sh demo|test|setup [extra args for snakemake or pytest]" >&2; exit 2 ;;
+  test)  setup; cluster_env; shift; PATH="$VENV/bin:$PATH" python -m pytest -q "$@" ;;
+  *) echo "usage: ./run.sh demo|test|setup|setup-cluster [extra args for snakemake or pytest]" >&2; exit 2 ;;
 esac
