@@ -7,6 +7,7 @@
 #   scripts/slurm_single_node.sh start DIR   write DIR/slurm.conf, start the daemons, wait until the
 #                                            node is idle; prints `export SLURM_CONF=DIR/slurm.conf`
 #   scripts/slurm_single_node.sh stop DIR    stop the daemons started in DIR, by their PIDs
+# `start` exits 3 where a real /etc/slurm/slurm.conf is (see link_default_conf), 1 on failure.
 # Environment: HIFIHEAD_SLURM_PORT (slurmctld port, slurmd uses the next one; default 16817),
 # HIFIHEAD_SLURM_PARTITION (default hifihead-test).
 set -euo pipefail
@@ -118,7 +119,8 @@ DEFAULT_CONF=/etc/slurm/slurm.conf
 link_default_conf() {
   local dir=$1
   if [ -e "$DEFAULT_CONF" ] && [ "$(readlink "$DEFAULT_CONF")" != "$dir/slurm.conf" ]; then
-    die "$DEFAULT_CONF exists: this script does not replace a real SLURM configuration"
+    log "$DEFAULT_CONF exists: this script does not replace a real SLURM configuration"
+    exit 3
   fi
   if [ -L "$DEFAULT_CONF" ] || [ ! -e "$DEFAULT_CONF" ]; then
     mkdir -p "$(dirname "$DEFAULT_CONF")"

@@ -111,6 +111,8 @@ def slurm_cluster(tmp_path_factory):
     env = {**os.environ, "HIFIHEAD_SLURM_PORT": str(free_port_pair()), "HIFIHEAD_SLURM_PARTITION": PARTITION}
     res = subprocess.run([str(SCRIPT), "start", str(home)], env=env, capture_output=True, text=True, timeout=180)
     try:
+        if res.returncode == 3:
+            unavailable(f"a real SLURM is configured here: {res.stderr.strip()}")
         if res.returncode != 0:
             logs = "".join(f"\n--- {p.name}\n{p.read_text()[-1500:]}" for p in home.glob("*.out"))
             pytest.fail(f"the test cluster did not start: {res.stderr}{logs}")
