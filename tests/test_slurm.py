@@ -99,11 +99,13 @@ def free_port_pair() -> int:
 @pytest.fixture(scope="module")
 def slurm_cluster(tmp_path_factory):
     """A running single-node SLURM: yields the environment for its client commands."""
+    if os.geteuid() != 0:
+        unavailable("the test cluster's slurmd runs jobs as their users: it needs root")
     if importlib.util.find_spec("snakemake_executor_plugin_slurm") is None:
         unavailable("snakemake-executor-plugin-slurm not installed (./run.sh setup-cluster)")
     if not Path("/usr/sbin/slurmctld").exists() and shutil.which("slurmctld") is None:
-        if os.geteuid() != 0 or shutil.which("apt-get") is None:
-            unavailable("SLURM is not installed and cannot be (needs root and apt-get)")
+        if shutil.which("apt-get") is None:
+            unavailable("SLURM is not installed and cannot be (no apt-get)")
         res = subprocess.run([str(SCRIPT), "install"], capture_output=True, text=True, timeout=900)
         if res.returncode != 0:
             unavailable(f"installing SLURM failed: {res.stderr[-2000:]}")
@@ -179,7 +181,7 @@ def test_build_3dmm_through_slurm_equals_a_local_run(slurm_cluster, ict_model_di
     jobs = {comment: (state, int(cpus), mem, part) for _, state, comment, cpus, mem, part in rows}
     assert sorted(jobs) == ["rule_build_3dmm", "rule_population_index",
                             "rule_population_shard_wildcards_0", "rule_population_shard_wildcards_1"]
-    declared = declared_resources(res.stderr)
+    declared = declared_resources(res.stdout + res.stderr)
     assert set(declared) == {"population_shard", "population_index", "build_3dmm"}
     for comment, (state, cpus, mem, part) in jobs.items():
         rule = re.sub(r"^rule_|_wildcards_.*$", "", comment)
