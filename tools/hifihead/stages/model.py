@@ -78,3 +78,36 @@ def build_albedo(dataset: Path, out: Path, resolution: int, components: int | No
     path = albedo.save(out, mean, basis, var, source, half=not full)
     click.echo(f"wrote {path}: {len(basis)} components at {resolution} px "
                f"({100 * float(var[:min(10, len(var))].sum() / max(var.sum(), 1e-30)):.1f}% variance in the first 10)")
+
+
+@model.command("build-head")
+@click.argument("population", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Head-model folder to write, e.g. models/head.")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package of the population's meshes.")
+@click.option("--components", type=int, default=None, help="Modes to keep [default: heads - 1].")
+@click.option("--template-resolution", type=int, default=512, show_default=True,
+              help="Size of the UV-tile templates (tiles 1-6).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the templates' skin mottling.")
+def build_head(population: Path, out: Path, model_dir: Path, components: int | None, template_resolution: int,
+               seed: int) -> None:
+    """Build the head model (plain PCA over regions B u C) from the head dataset POPULATION.
+
+    POPULATION: a head dataset (dataset.json, schema data_schema/head-dataset.v1.schema.json)
+    whose subjects/NNNN/mesh.ply are full heads in the model's topology, e.g. 'hifihead synth
+    heads'.
+
+    OUT gets head-model.json (schema data_schema/head-model.v1.schema.json), shape.npz (B u C
+    vertex ids, mean, basis at one std per mode) and templates.npz (UV tiles 1-6 from the
+    population's part colours, the eyelash coverage).
+    """
+    from ..head import model as head_model
+    from ..model import package
+
+    if template_resolution < 16:
+        raise click.BadParameter("must be at least 16", param_hint="--template-resolution")
+    built = head_model.build(package.load(model_dir), population, components, template_resolution, seed)
+    path = head_model.save(out, built)
+    v = built.variance
+    click.echo(f"wrote {path}: {built.n_components} modes over {len(built.vertices)} vertices "
+               f"({100 * float(v[:min(10, len(v))].sum() / max(v.sum(), 1e-30)):.1f}% variance in the first 10)")

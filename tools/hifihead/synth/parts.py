@@ -92,29 +92,35 @@ def _eye_geometry(model: MorphableModel, side: str) -> tuple[np.ndarray, np.ndar
     return per_model_cache(model, ("eye", side), make)
 
 
+def eye_pattern(q: np.ndarray, axis: np.ndarray, eye: EyeParams, iris_degrees: float = IRIS_DEGREES) -> np.ndarray:
+    """Linear RGB (M, 3) of eyeball points q (M, 3) given relative to the eyeball centre, by
+    the angle from the unit optical axis (3,): pupil, iris with radial streaks, collarette and
+    limbal ring out to ``iris_degrees``, then sclera."""
+    phase = eye.streak_phase
+    dist = np.linalg.norm(q, axis=1)
+    angle = np.degrees(np.arccos(np.clip(q @ axis / np.maximum(dist, 1e-12), -1, 1)))
+    e1 = np.cross(axis, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    around = np.arctan2(q @ e2, q @ e1)
+    r = angle / iris_degrees                                          # 1 at the limbus
+    iris = np.asarray(eye.iris_rgb)
+    streak = 1 + eye.streaks * (np.sin(13 * around + phase[0]) * np.sin(7 * around + phase[1]))
+    collarette = 1 + 0.5 * np.exp(-0.5 * ((r - eye.pupil_fraction - 0.15) / 0.06) ** 2)
+    limbus = 1 - eye.limbal_ring * np.clip((r - 0.8) / 0.2, 0, 1)
+    col = iris[None] * (streak * collarette * limbus)[:, None]
+    col = np.where((r < eye.pupil_fraction)[:, None], 0.008, col)
+    sclera = np.asarray(eye.sclera_rgb)[None] * (1 - 0.12 * np.clip((angle - 60) / 40, 0, 1))[:, None]
+    blend = np.clip((r - 1.0) / 0.08, 0, 1)[:, None]
+    return np.clip(col * (1 - blend) + sclera * blend, 0, 1)
+
+
 def eye_vertex_colors(model: MorphableModel, eye: EyeParams) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Per eye ("left", "right"): (eyeball vertex indices (M,), linear RGB (M, 3))."""
     out = {}
-    phase = eye.streak_phase
     for side in ("left", "right"):
         idx, centre, axis = _eye_geometry(model, side)
-        q = model.mean[idx].astype(np.float64) - centre
-        dist = np.linalg.norm(q, axis=1)
-        angle = np.degrees(np.arccos(np.clip(q @ axis / dist, -1, 1)))
-        e1 = np.cross(axis, [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(axis, e1)
-        around = np.arctan2(q @ e2, q @ e1)
-        r = angle / IRIS_DEGREES                                      # 1 at the limbus
-        iris = np.asarray(eye.iris_rgb)
-        streak = 1 + eye.streaks * (np.sin(13 * around + phase[0]) * np.sin(7 * around + phase[1]))
-        collarette = 1 + 0.5 * np.exp(-0.5 * ((r - eye.pupil_fraction - 0.15) / 0.06) ** 2)
-        limbus = 1 - eye.limbal_ring * np.clip((r - 0.8) / 0.2, 0, 1)
-        col = iris[None] * (streak * collarette * limbus)[:, None]
-        col = np.where((r < eye.pupil_fraction)[:, None], 0.008, col)
-        sclera = np.asarray(eye.sclera_rgb)[None] * (1 - 0.12 * np.clip((angle - 60) / 40, 0, 1))[:, None]
-        blend = np.clip((r - 1.0) / 0.08, 0, 1)[:, None]
-        out[side] = (idx, np.clip(col * (1 - blend) + sclera * blend, 0, 1))
+        out[side] = (idx, eye_pattern(model.mean[idx].astype(np.float64) - centre, axis, eye))
     return out
 
 

@@ -1,0 +1,210 @@
+"""The head's UV tiles: tile 0 from the face maps (refine-maps or regional-fit) with the
+eyes painted in, tiles 1-6 from the head model's population templates colour-matched to the
+face's skin, and no colour step where tile 0 meets tile 1.
+
+Colour matching is Reinhard et al.'s transfer ("Color Transfer between Images", 2001): mean
+and standard deviation per channel in the decorrelated l-alpha-beta space, from the
+template's skin texels to the face map's plain-skin texels (outside the nose, mouth and
+eye/brow regions). The seam: a vertex on the tile-0/tile-1 border has one UV in each map;
+the tile-1 map gets a smooth per-vertex correction (a screened-Laplacian extension, over the
+mesh, of the colour difference at those vertices, decaying within ~2 cm) so both maps give
+it the same colour.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import spsolve
+
+from ..color import luminance, srgb_encode
+from ..model.package import MorphableModel
+from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy, uv_to_pixel
+from ..synth.parts import EyeParams, eye_pattern
+from .complete import graph_laplacian
+
+_RGB2LMS = np.array([[0.3811, 0.5783, 0.0402], [0.1967, 0.7244, 0.0782], [0.0241, 0.1288, 0.8444]])
+_LMS2LAB = np.diag([1 / np.sqrt(3), 1 / np.sqrt(6), 1 / np.sqrt(2)]) @ np.array([[1, 1, 1], [1, 1, -2], [1, -1, 0]])
+EYE_RASTER_PX = 256            # the eye charts are painted at this resolution, then scaled
+SKIN_STATS_PX = 256            # face-map resolution the skin statistics are taken at
+SEAM_SCREENING = 0.05          # screened Laplacian: correction decays over ~1/sqrt(this) rings
+EYE_DEFAULTS = dict(pupil_fraction=0.38, streaks=0.25, limbal_ring=0.5, streak_phase=(0.0, 0.0),
+                    sclera_rgb=(0.66, 0.62, 0.57))
+
+
+def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
+    """Linear RGB (..., 3) -> Reinhard's l-alpha-beta (..., 3)."""
+    lms = np.maximum(np.asarray(rgb, np.float64) @ _RGB2LMS.T, 1e-6)
+    return np.log10(lms) @ _LMS2LAB.T
+
+
+def lab_to_rgb(lab: np.ndarray) -> np.ndarray:
+    lms = 10.0 ** (np.asarray(lab, np.float64) @ np.linalg.inv(_LMS2LAB).T)
+    return lms @ np.linalg.inv(_RGB2LMS).T
+
+
+def reinhard(img: np.ndarray, src_pixels: np.ndarray, dst_pixels: np.ndarray) -> np.ndarray:
+    """Transfer (R, R, 3) linear ``img`` so its ``src_pixels`` (P, 3) statistics become those
+    of ``dst_pixels`` (Q, 3)."""
+    s, d = rgb_to_lab(src_pixels), rgb_to_lab(dst_pixels)
+    gain = d.std(0) / np.maximum(s.std(0), 1e-6)
+    out = (rgb_to_lab(img) - s.mean(0)) * gain + d.mean(0)
+    return np.clip(lab_to_rgb(out), 0, 1).astype(np.float32)
+
+
+def _part_mask(model: MorphableModel, tri_id: np.ndarray, parts: list[str]) -> np.ndarray:
+    ids = [model.part_names.index(p) for p in parts]
+    return (tri_id >= 0) & np.isin(model.triangle_part[np.maximum(tri_id, 0)], ids)
+
+
+def face_skin_pixels(model: MorphableModel, albedo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(plain skin texels (P, 3), brow/lash-dark texels (Q, 3)) of a face map (R, R, 3):
+    face-region texels outside the nose, mouth and eye regions; the darkest 5 % of the eye
+    regions (the brows) give the lash colour."""
+    small = cv2.resize(albedo, (SKIN_STATS_PX, SKIN_STATS_PX), interpolation=cv2.INTER_AREA)
+    tris = model.face_triangles()
+    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[tris], SKIN_STATS_PX, 0)
+    t = model.triangles[tris]
+    w = {k: bake_vertex_attribute(model.regions[k], t, local, bary) for k in ("face_A", "nose", "mouth", "eyes")}
+    plain = (local >= 0) & (w["face_A"] > 0.99) & (w["nose"] < 0.01) & (w["mouth"] < 0.01) & (w["eyes"] < 0.01)
+    eyes = small[(local >= 0) & (w["eyes"] > 0.5)]
+    lum = luminance(eyes)
+    dark = eyes[lum <= np.percentile(lum, 5)] if len(eyes) else small[plain]
+    return small[plain], dark
+
+
+@dataclass
+class Tiles:
+    """albedo, normal: tile -> (R, R, 3) float32 (linear; unit tangent-space); lash_alpha
+    (R, R); seam_max_8bit: largest sRGB 8-bit difference between the tile-0 and tile-1 colours
+    of the vertices on their border, after the correction (and before it)."""
+
+    albedo: dict[int, np.ndarray]
+    normal: dict[int, np.ndarray]
+    lash_alpha: np.ndarray
+    seam_max_8bit: dict[str, float]
+
+
+def paint_eyes(model: MorphableModel, albedo: np.ndarray, iris_rgb: np.ndarray, iris_degrees: float,
+               skin_rgb: np.ndarray) -> np.ndarray:
+    """Tile 0 with the eyeball texels painted with an iris of ``iris_rgb`` (angular radius
+    ``iris_degrees`` on the mean eyeball) over sclera, and the eye-blend / occlusion texels in
+    darkened skin (as the synthetic population paints them)."""
+    res = albedo.shape[0]
+    low = min(res, EYE_RASTER_PX)
+    parts = ["eyeball_left", "eyeball_right", "eye_blend_left", "eye_blend_right",
+             "eye_occlusion_left", "eye_occlusion_right"]
+    sel = np.flatnonzero(np.isin(model.triangle_part, [model.part_names.index(p) for p in parts]))
+    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[sel], low, 0)
+    tri_id = np.where(local >= 0, sel[np.maximum(local, 0)], -1)
+    paint = np.zeros((low, low, 3), np.float32)
+    eye = EyeParams(iris_name="measured", iris_rgb=tuple(float(c) for c in iris_rgb), **EYE_DEFAULTS)
+    pos = bake_vertex_attribute(model.mean, model.triangles, tri_id, bary)
+    for side in ("left", "right"):
+        idx = np.asarray(model.vertex_sets[f"eyeball_{side}"])
+        p = model.mean[idx].astype(np.float64)
+        centre = np.linalg.lstsq(np.c_[2 * p, np.ones(len(p))], (p ** 2).sum(1), rcond=None)[0][:3]
+        outer = model.mean[model.vertex_sets[f"sclera_{side}"]].astype(np.float64)
+        apex = outer[np.argmax(outer[:, 2])]
+        axis = (apex - centre) / np.linalg.norm(apex - centre)
+        m = _part_mask(model, tri_id, [f"eyeball_{side}"])
+        paint[m] = eye_pattern(pos[m] - centre, axis, eye, iris_degrees)
+        paint[_part_mask(model, tri_id, [f"eye_blend_{side}"])] = 0.6 * skin_rgb
+        paint[_part_mask(model, tri_id, [f"eye_occlusion_{side}"])] = 0.35 * skin_rgb
+    # painted at a low resolution (the ICT eye charts are small; the rasteriser's cost grows
+    # with the map's area) and scaled up onto the face map
+    inside = (tri_id >= 0).astype(np.uint8)
+    rows, cols = nearest_inside_approx(inside > 0)
+    paint = cv2.resize(paint[rows, cols], (res, res), interpolation=cv2.INTER_LINEAR)
+    mask = cv2.resize(inside, (res, res), interpolation=cv2.INTER_NEAREST) > 0
+    out = albedo.copy()
+    out[mask] = paint[mask]
+    return out.astype(np.float32)
+
+
+def sample(img: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """Bilinear samples (P, C) of an image (H, W, C) at pixel coordinates px (P, 2) (x, y)."""
+    n = len(px)
+    width = 1024
+    rows = -(-n // width)
+    grid = np.zeros((rows * width, 2), np.float32)
+    grid[:n] = px
+    grid = grid.reshape(rows, width, 2)
+    out = cv2.remap(img, grid[..., 0], grid[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * width, -1)[:n]
+
+
+def _vertex_colour(img: np.ndarray, model: MorphableModel, tile: int, tris: np.ndarray, n: int) -> np.ndarray:
+    """(n, 3) bilinear colour of each vertex at its corners' UVs in ``tile`` among ``tris``
+    (mean over corners), NaN for vertices without one."""
+    corners = model.triangle_uv[tris].ravel()
+    verts = model.triangles[tris].ravel()
+    px = uv_to_pixel(model.uv[corners], img.shape[0], tile).astype(np.float32)
+    col = sample(img, px)
+    acc = np.zeros((n, 3))
+    cnt = np.zeros(n)
+    np.add.at(acc, verts, col)
+    np.add.at(cnt, verts, 1)
+    return np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], np.nan)
+
+
+def match_seam(model: MorphableModel, tile0: np.ndarray, tile1: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+    """Tile 1 corrected so every vertex with UVs in both tiles gets tile 0's colour from it."""
+    n = model.n_vertices
+    in0 = np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 0
+    in1 = np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 1
+    skin = np.isin(model.triangle_part, [model.part_names.index(p) for p in ("face", "head_neck")])
+    t0, t1 = np.flatnonzero(in0 & skin), np.flatnonzero(in1 & skin)
+    c0 = _vertex_colour(tile0, model, 0, t0, n)
+    c1 = _vertex_colour(tile1, model, 1, t1, n)
+    seam = ~np.isnan(c0[:, 0]) & ~np.isnan(c1[:, 0])
+    verts1 = np.unique(model.triangles[t1])
+    free = np.setdiff1d(verts1, np.flatnonzero(seam))
+    lap = graph_laplacian(model.triangles[t1], n)
+    fixed = np.flatnonzero(seam)
+    a = (lap + SEAM_SCREENING * sparse.eye(n)).tocsr()
+    delta = np.zeros((n, 3))
+    delta[fixed] = c0[fixed] - c1[fixed]
+    rhs = -(a[free][:, fixed] @ delta[fixed])
+    delta[free] = spsolve(a[free][:, free].tocsc(), rhs).reshape(len(free), 3)
+    tri1 = np.flatnonzero(in1)
+    res = tile1.shape[0]
+    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[tri1], res, 1)
+    tri_id = np.where(local >= 0, tri1[np.maximum(local, 0)], -1)
+    skin_tex = (tri_id >= 0) & skin[np.maximum(tri_id, 0)]
+    corr = bake_vertex_attribute(delta, model.triangles, np.where(skin_tex, tri_id, -1), bary)
+    out = np.clip(tile1 + corr, 0, 1).astype(np.float32)
+    # pad the corrected charts again so sampling at chart borders reads chart texels
+    inside = tri_id >= 0
+    rows, cols = nearest_inside_approx(inside)
+    out = np.where(inside[..., None], out, out[rows, cols])
+
+    def worst(img1):
+        c1b = _vertex_colour(img1, model, 1, t1, n)
+        e = np.abs(srgb_encode(c0[seam]) - srgb_encode(c1b[seam])) * 255
+        return float(e.max()) if len(e) else 0.0
+    return out, {"before": worst(tile1), "after": worst(out)}
+
+
+def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0: np.ndarray, normal0: np.ndarray,
+               iris_rgb: np.ndarray, iris_degrees: float) -> Tiles:
+    """All tiles of the completed head (tile 0 at the face maps' resolution, 1-6 at the
+    templates')."""
+    skin, dark = face_skin_pixels(model, albedo0)
+    skin_mean = skin.mean(0)
+    tile0 = paint_eyes(model, albedo0, iris_rgb, iris_degrees, skin_mean)
+    t1 = templates["tile1"]
+    tri_id, _ = uv_rasterize_numpy(model.uv, model.triangle_uv, t1.shape[0], 1)
+    src = t1[_part_mask(model, tri_id, ["head_neck"])]
+    tile1, seam = match_seam(model, tile0, reinhard(t1, src, skin))
+    albedo = {0: tile0, 1: tile1}
+    for k in (2, 3, 4, 5):
+        albedo[k] = templates[f"tile{k}"].astype(np.float32)
+    lash = np.median(dark, axis=0) if len(dark) else templates["tile6"].reshape(-1, 3).mean(0)
+    albedo[6] = np.broadcast_to(lash.astype(np.float32), templates["tile6"].shape).copy()
+    flat = lambda r: np.broadcast_to(np.array([0, 0, 1], np.float32), (r, r, 3)).copy()  # noqa: E731
+    normal = {0: normal0.astype(np.float32), **{k: flat(albedo[k].shape[0]) for k in range(1, 7)}}
+    return Tiles(albedo=albedo, normal=normal, lash_alpha=templates["tile6_alpha"], seam_max_8bit=seam)
