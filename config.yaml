@@ -54,6 +54,16 @@ optimize:
     feature_weight: 3.0    # nose, mouth and eye regions count this much
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)
 
+# complete-head: the head model (`hifihead model build-head`: plain PCA over regions B u C
+# of the albedo population's full heads, and the UV-tile templates) and its regression to
+# each fitted face (`hifihead complete-head`).
+head:
+  out: models/head
+  template_resolution: 512   # UV tiles 1-6
+  seed: 0                    # templates' skin mottling
+  ridge: 1.0                 # regression prior (1: a 1 mm residual weighs one std of a mode)
+  back_weight: 1.0           # reference back head on B vs the face on D (0: fit D alone)
+
 # build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
 build_3dmm:
   population: data/population

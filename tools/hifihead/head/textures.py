@@ -156,8 +156,10 @@ def match_seam(model: MorphableModel, tile0: np.ndarray, tile1: np.ndarray) -> t
     n = model.n_vertices
     in0 = np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 0
     in1 = np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 1
-    skin = np.isin(model.triangle_part, [model.part_names.index(p) for p in ("face", "head_neck")])
-    t0, t1 = np.flatnonzero(in0 & skin), np.flatnonzero(in1 & skin)
+    # tile 0's face meets tile 1's head and neck, and (at the inner lips and lid rims) the
+    # mouth and eye sockets: every tile-1 part takes part
+    face = model.triangle_part == model.part_names.index("face")
+    t0, t1 = np.flatnonzero(in0 & face), np.flatnonzero(in1)
     c0 = _vertex_colour(tile0, model, 0, t0, n)
     c1 = _vertex_colour(tile1, model, 1, t1, n)
     seam = ~np.isnan(c0[:, 0]) & ~np.isnan(c1[:, 0])
@@ -174,20 +176,23 @@ def match_seam(model: MorphableModel, tile0: np.ndarray, tile1: np.ndarray) -> t
     res = tile1.shape[0]
     local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[tri1], res, 1)
     tri_id = np.where(local >= 0, tri1[np.maximum(local, 0)], -1)
-    skin_tex = (tri_id >= 0) & skin[np.maximum(tri_id, 0)]
-    corr = bake_vertex_attribute(delta, model.triangles, np.where(skin_tex, tri_id, -1), bary)
+    corr = bake_vertex_attribute(delta, model.triangles, tri_id, bary)
     out = np.clip(tile1 + corr, 0, 1).astype(np.float32)
     # pad the corrected charts again so sampling at chart borders reads chart texels
     inside = tri_id >= 0
     rows, cols = nearest_inside_approx(inside)
     out = np.where(inside[..., None], out, out[rows, cols])
 
-    def worst(img1):
-        c1b = _vertex_colour(img1, model, 1, t1, n)
-        e = np.abs(srgb_encode(c0[seam]) - srgb_encode(c1b[seam])) * 255
-        return float(e.max()) if len(e) else 0.0
-    return out, {"before": worst(tile1), "after": worst(out)}
+    # skin seam (face | head_neck) and the rest (inner lips, lid rims: thin tile-1 strips)
+    neck = np.zeros(n, bool)
+    neck[model.triangles[model.triangle_part == model.part_names.index("head_neck")]] = True
 
+    def worst(img1, sel):
+        c1b = _vertex_colour(img1, model, 1, t1, n)
+        e = np.abs(srgb_encode(c0[sel]) - srgb_encode(c1b[sel])) * 255
+        return float(e.max()) if len(e) else 0.0
+    return out, {"skin_before": worst(tile1, seam & neck), "skin": worst(out, seam & neck),
+                 "sockets_before": worst(tile1, seam & ~neck), "sockets": worst(out, seam & ~neck)}
 
 def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0: np.ndarray, normal0: np.ndarray,
                iris_rgb: np.ndarray, iris_degrees: float) -> Tiles:
