@@ -158,7 +158,7 @@ def test_cli_writes_the_contract(run_cli, ict_model, ict_model_dir, head_dir, fi
     assert v.shape == (ict_model.n_vertices, 3)
     for mat in doc["materials"]:
         img = artefacts.read_image(out / mat["albedo"])
-        assert img.shape[2] == (4 if mat["alpha"] == "MASK" else 3)
+        assert img.shape[2] == (3 if mat["alpha"] == "OPAQUE" else 4)
         assert (out / mat["normal"]).is_file()
     assert artefacts.read_image(out / "textures" / "tile0_albedo.png").shape[:2] == (64, 64)
     lash = artefacts.read_image(out / "textures" / "tile6_albedo.png")[..., 3]

@@ -1,8 +1,10 @@
 """Eyes and teeth (paper, "Accessories"): ICT's template parts placed and scaled from
 reference points of the completed head, then checked against the skin.
 
-Eyeballs: a similarity (rotation, uniform scale, translation; Umeyama) from the mean head's
-eye corners and lid landmarks to the fitted head's, applied to the mean eyeball; then moved
+Eyeballs: a uniform scale and translation from the mean head's lid margin (the face
+vertices on the eye opening's rim, with the eye corners and lid landmarks) to the fitted
+head's, applied to the mean eyeball (the rim is nearly planar: a rotation fitted to it
+tilts the eyeball); then moved
 back along its optical axis until no eyeball vertex lies in front of the lids at neutral or
 at full eyeBlink (the model's eyeBlink_L/R offsets). The lacrimal, eye-blend and
 eye-occlusion parts are lid geometry (eyeBlink moves them with the lids), so they stay where
@@ -47,16 +49,46 @@ def similarity(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return t
 
 
+def scale_translation(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """4x4 uniform scale + translation (no rotation) mapping src (P, 3) onto dst (P, 3) in
+    least squares: for reference points that are nearly coplanar, where a rotation is
+    poorly determined."""
+    ms, md = src.mean(0), dst.mean(0)
+    a, b = src - ms, dst - md
+    scale = float((a * b).sum() / (a ** 2).sum())
+    t = np.eye(4)
+    t[:3, :3] *= scale
+    t[:3, 3] = md - scale * ms
+    return t
+
+
+def lid_margin(model: MorphableModel, side: str) -> np.ndarray:
+    """Ids of the face vertices on the eye opening's rim (those sharing a triangle with the
+    eye socket), plus the eye's six Multi-PIE landmarks."""
+    socket = np.zeros(model.n_vertices, bool)
+    socket[np.asarray(model.vertex_sets[f"eye_socket_{side}"])] = True
+    face = np.zeros(model.n_vertices, bool)
+    face[np.asarray(model.vertex_sets["face"])] = True
+    t = model.triangles[socket[model.triangles].any(1)]
+    rim = np.unique(t[face[t]])
+    return np.union1d(rim, np.asarray(model.vertex_sets["landmarks68"])[EYE_POINTS[side]])
+
+
 def apply(t: np.ndarray, p: np.ndarray) -> np.ndarray:
     return np.asarray(p, np.float64) @ t[:3, :3].T + t[:3, 3]
 
 
 def outside_depth(origin: np.ndarray, axis: np.ndarray, points: np.ndarray, vertices: np.ndarray,
                   triangles: np.ndarray, half_angle_deg: float = 75.0, resolution: int = 256) -> np.ndarray:
-    """(P,) how far (m) each point lies beyond the surface seen from ``origin``: along the
-    ray from origin through the point, its depth behind the nearest surface crossing (0 where
-    the ray meets no triangle first). Points more than ``half_angle_deg`` from ``axis`` count
-    0 (not tested).
+    """(P,) how far (m) each point lies beyond the skin seen from ``origin``: along the ray
+    from origin through the point, its depth behind the nearest crossing of a triangle that
+    faces away from the origin (the outer skin, which the ray leaves through; 0 where there is
+    none before the point). Points more than ``half_angle_deg`` from ``axis`` count 0.
+
+    Only outward-facing crossings count: the skin folds in at the lid margins and lips, and
+    a part that crosses that inner surface stays hidden inside the tissue (ICT's eyeballs do
+    so by design, by up to 1.3 mm on the mean head, under the occlusion shell); one that
+    crosses the outer skin shows through it.
 
     All rays share one origin, so a gnomonic projection about ``axis`` (which keeps straight
     lines straight) turns the test into one z-buffer rasterisation of the triangles
@@ -76,6 +108,9 @@ def outside_depth(origin: np.ndarray, axis: np.ndarray, points: np.ndarray, vert
         return np.stack([(q @ e1 / zs + extent) * scale, (q @ e2 / zs + extent) * scale], axis=-1), z
 
     out = np.zeros(len(points))
+    v = np.asarray(vertices, np.float64)
+    n = np.cross(v[triangles[:, 1]] - v[triangles[:, 0]], v[triangles[:, 2]] - v[triangles[:, 0]])
+    triangles = triangles[(n * (v[triangles].mean(1) - origin)).sum(1) > 0]
     used = np.unique(triangles)
     if not len(used):
         return out
@@ -127,8 +162,8 @@ def eyeball_sphere(points: np.ndarray) -> tuple[np.ndarray, float]:
 
 def place_eye(model: MorphableModel, head: np.ndarray, side: str, max_steps: int = 40) -> tuple[np.ndarray, Eye]:
     """Placed eyeball vertices (M, 3) (ids model.vertex_sets[f'eyeball_{side}']) and the Eye."""
-    lm = np.asarray(model.vertex_sets["landmarks68"])[EYE_POINTS[side]]
-    t = similarity(model.mean[lm].astype(np.float64), head[lm])
+    ref = lid_margin(model, side)
+    t = scale_translation(model.mean[ref].astype(np.float64), head[ref])
     idx = np.asarray(model.vertex_sets[f"eyeball_{side}"])
     placed = apply(t, model.mean[idx])
     centre, radius = eyeball_sphere(placed)

@@ -16,6 +16,7 @@ so the join has neither a step nor a crease, and A is kept exactly.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import sparse
@@ -23,7 +24,8 @@ from scipy.sparse.linalg import splu
 
 from ..geometry import triangle_normals
 from ..model.package import MorphableModel
-from .model import HeadModel
+if TYPE_CHECKING:                      # model -> templates -> textures -> complete
+    from .model import HeadModel
 
 
 @dataclass

@@ -9,7 +9,8 @@ Layout of a head-model folder (schema ``data_schema/head-model.v1.schema.json``)
                         float32 metres, basis (K, M, 3) float32 (one standard deviation per
                         mode), variance (K,)
       templates.npz     per tile k (1..6): tile<k> (R, R, 3) float32 linear albedo, and
-                        tile6_alpha (R, R) float32 lash coverage
+                        tile6_alpha (R, R) float32 lash coverage; the UV rasterisations of
+                        ``textures.uv_tables`` (topology only, stored to save their time)
 
 The paper builds it from its 200 scanned heads; here from ``hifihead synth heads``
 (population meshes are full heads in the model's topology, so no registration is needed).
@@ -92,7 +93,7 @@ def save(out: Path, head: HeadModel) -> Path:
     with artefacts.atomic_dir(out) as tmp:
         np.savez_compressed(tmp / "shape.npz", vertices=head.vertices, mean=head.mean.astype(np.float32),
                             basis=head.basis.astype(np.float32), variance=head.variance)
-        np.savez_compressed(tmp / "templates.npz", **{k: v.astype(np.float32) for k, v in head.templates.items()})
+        np.savez_compressed(tmp / "templates.npz", **head.templates)
         artefacts.write_json(tmp / "head-model.json", head.manifest, FORMAT)
     return out / "head-model.json"
 

@@ -22,10 +22,12 @@ from .templates import LASH_TILE
 FORMAT = "hifihead.head/1"
 MAPS_NAMES = (("albedo.exr", "normal.exr"), ("albedo_2048.exr", "normal_2048.exr"))
 MIN_MAP_PX = 16
-MATERIALS = (  # name, tile, parts (those with triangles in the tile), alpha mode
+MATERIALS = (  # name, tile, parts (those with triangles in the tile), alpha mode, own maps
     ("skin", 0, ("face",), "OPAQUE"),
-    ("eyes", 0, ("eyeball_left", "eyeball_right", "eye_blend_left", "eye_blend_right",
-                 "eye_occlusion_left", "eye_occlusion_right"), "OPAQUE"),
+    # ICT's eye parts use tile 0's UV space over the face's charts: maps of their own
+    ("eyes", 0, ("eyeball_left", "eyeball_right"), "OPAQUE", "eyes"),
+    ("eye_occlusion", 0, ("eye_occlusion_left", "eye_occlusion_right"), "BLEND", "eye_occlusion"),
+    ("eye_blend", 0, ("eye_blend_left", "eye_blend_right"), "BLEND", "eye_blend"),
     ("head", 1, ("face", "head_neck", "mouth_socket", "eye_socket_left", "eye_socket_right"), "OPAQUE"),
     ("gums_tongue", 2, ("gums_tongue",), "OPAQUE"),
     ("teeth", 3, ("teeth",), "OPAQUE"),
@@ -149,9 +151,21 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
         (tmp / "textures").mkdir()
         materials = []
         written = set()
-        for name, tile, parts, alpha in MATERIALS:
+        own = {"eyes": tiles.eyes, "eye_occlusion": tiles.eye_occlusion,
+               # the blend shell softens the eyeball / lid contact: half-transparent skin
+               "eye_blend": np.concatenate([np.broadcast_to(0.6 * tiles.skin_rgb, (8, 8, 3)),
+                                            np.full((8, 8, 1), 0.5)], axis=-1)}
+        flat = np.full((8, 8, 3), 0.5)
+        flat[..., 2] = 1.0
+        for name, tile, parts, alpha, *maps in MATERIALS:
             a, n = f"textures/tile{tile}_albedo.png", f"textures/tile{tile}_normal.png"
-            if tile not in written:
+            if maps:
+                a, n = f"textures/{maps[0]}_albedo.png", f"textures/{maps[0]}_normal.png"
+                img = own[maps[0]]
+                rgb = srgb_encode(img[..., :3])
+                artefacts.write_image(tmp / a, _png(np.concatenate([rgb, img[..., 3:]], axis=-1)))
+                artefacts.write_image(tmp / n, _png(flat))
+            elif tile not in written:
                 rgb = srgb_encode(tiles.albedo[tile])
                 if tile == LASH_TILE:
                     rgb = np.concatenate([rgb, tiles.lash_alpha[..., None]], axis=-1)

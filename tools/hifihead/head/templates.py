@@ -19,6 +19,7 @@ from ..errors import InputError
 from ..model.package import MorphableModel
 from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy
 from ..synth import relief
+from .textures import uv_tables
 
 TILES = (1, 2, 3, 4, 5, 6)
 SKIN_PARTS = ("face", "head_neck", "eye_socket_left", "eye_socket_right")
@@ -97,4 +98,5 @@ def build_templates(model: MorphableModel, population: Path, subjects: list[str]
         out[f"tile{tile}"] = img
         if tile == LASH_TILE:
             out["tile6_alpha"] = lash_coverage(model, tri_id, bary)
+    out.update(uv_tables(model, resolution))
     return out

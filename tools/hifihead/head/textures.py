@@ -1,5 +1,5 @@
-"""The head's UV tiles: tile 0 from the face maps (refine-maps or regional-fit) with the
-eyes painted in, tiles 1-6 from the head model's population templates colour-matched to the
+"""The head's UV tiles: tile 0 from the face maps (refine-maps or regional-fit), maps of
+their own for the eyeballs and eye occlusion (ICT lays them over tile 0's face), tiles 1-6 from the head model's population templates colour-matched to the
 face's skin, and no colour step where tile 0 meets tile 1.
 
 Colour matching is Reinhard et al.'s transfer ("Color Transfer between Images", 2001): mean
@@ -28,8 +28,9 @@ from .complete import graph_laplacian
 
 _RGB2LMS = np.array([[0.3811, 0.5783, 0.0402], [0.1967, 0.7244, 0.0782], [0.0241, 0.1288, 0.8444]])
 _LMS2LAB = np.diag([1 / np.sqrt(3), 1 / np.sqrt(6), 1 / np.sqrt(2)]) @ np.array([[1, 1, 1], [1, 1, -2], [1, -1, 0]])
-EYE_RASTER_PX = 256            # the eye charts are painted at this resolution, then scaled
+EYE_MAP_PX = 512               # eyeball and eye-occlusion maps
 SKIN_STATS_PX = 256            # face-map resolution the skin statistics are taken at
+MAX_GAIN = 1.5                 # bound of Reinhard's per-channel std ratio
 SEAM_SCREENING = 0.05          # screened Laplacian: correction decays over ~1/sqrt(this) rings
 EYE_DEFAULTS = dict(pupil_fraction=0.38, streaks=0.25, limbal_ring=0.5, streak_phase=(0.0, 0.0),
                     sclera_rgb=(0.66, 0.62, 0.57))
@@ -37,22 +38,55 @@ EYE_DEFAULTS = dict(pupil_fraction=0.38, streaks=0.25, limbal_ring=0.5, streak_p
 
 def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
     """Linear RGB (..., 3) -> Reinhard's l-alpha-beta (..., 3)."""
-    lms = np.maximum(np.asarray(rgb, np.float64) @ _RGB2LMS.T, 1e-6)
-    return np.log10(lms) @ _LMS2LAB.T
+    lms = np.maximum(np.asarray(rgb, np.float32) @ _RGB2LMS.T.astype(np.float32), 1e-6)
+    return np.log10(lms) @ _LMS2LAB.T.astype(np.float32)
 
 
 def lab_to_rgb(lab: np.ndarray) -> np.ndarray:
-    lms = 10.0 ** (np.asarray(lab, np.float64) @ np.linalg.inv(_LMS2LAB).T)
-    return lms @ np.linalg.inv(_RGB2LMS).T
+    lms = np.power(np.float32(10.0), np.asarray(lab, np.float32) @ np.linalg.inv(_LMS2LAB).T.astype(np.float32))
+    return lms @ np.linalg.inv(_RGB2LMS).T.astype(np.float32)
 
 
 def reinhard(img: np.ndarray, src_pixels: np.ndarray, dst_pixels: np.ndarray) -> np.ndarray:
     """Transfer (R, R, 3) linear ``img`` so its ``src_pixels`` (P, 3) statistics become those
     of ``dst_pixels`` (Q, 3)."""
     s, d = rgb_to_lab(src_pixels), rgb_to_lab(dst_pixels)
-    gain = d.std(0) / np.maximum(s.std(0), 1e-6)
+    # the template's skin is smoother than a face map (no pores, brows, freckles): an
+    # unbounded ratio would blow its mottling and its non-skin parts up
+    gain = np.clip(d.std(0) / np.maximum(s.std(0), 1e-6), 1 / MAX_GAIN, MAX_GAIN)
     out = (rgb_to_lab(img) - s.mean(0)) * gain + d.mean(0)
     return np.clip(lab_to_rgb(out), 0, 1).astype(np.float32)
+
+
+
+
+def _raster(model: MorphableModel, triangles: np.ndarray, resolution: int, tile: int) -> tuple[np.ndarray, np.ndarray]:
+    """(triangle id (R, R) int32 into model.triangles, -1 off; barycentric (R, R, 3) float32)
+    of the given triangles (F',) in ``tile``."""
+    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[triangles], resolution, tile)
+    return np.where(local >= 0, triangles[np.maximum(local, 0)], -1).astype(np.int32), bary
+
+
+def uv_tables(model: MorphableModel, tile1_resolution: int) -> dict[str, np.ndarray]:
+    """The rasterisations the tiles need, which depend on the topology only (a head model
+    stores them: rasterising takes most of the stage's time otherwise): '<name>_triangle'
+    (R, R) int32 and '<name>_bary' (R, R, 3) float32 for 'face' (tile-0 face triangles at
+    SKIN_STATS_PX), 'eyes' (the left eyeball's outer shell: both eyes share one UV layout) and 'occlusion'
+    (the left eye occlusion) at EYE_MAP_PX, and 'tile1' (all tile-1 triangles)."""
+    part = lambda name: np.flatnonzero(model.triangle_part == model.part_names.index(name))  # noqa: E731
+    ball = part("eyeball_left")
+    # the outer shell (cornea and wet layer, vertex set sclera_*): ICT draws it transparent
+    # over the inner one, but their UVs overlap, so one map serves only one of them; opaque
+    # materials show the outer shell, so the map is painted for it
+    outer = ball[np.isin(model.triangles[ball], np.asarray(model.vertex_sets["sclera_left"])).all(1)]
+    tile1 = np.flatnonzero(np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 1)
+    out = {}
+    for name, tris, res, tile in (("face", model.face_triangles(), SKIN_STATS_PX, 0),
+                                  ("eyes", outer, EYE_MAP_PX, 0),
+                                  ("occlusion", part("eye_occlusion_left"), EYE_MAP_PX, 0),
+                                  ("tile1", tile1, tile1_resolution, 1)):
+        out[f"{name}_triangle"], out[f"{name}_bary"] = _raster(model, tris, res, tile)
+    return out
 
 
 def _part_mask(model: MorphableModel, tri_id: np.ndarray, parts: list[str]) -> np.ndarray:
@@ -60,17 +94,16 @@ def _part_mask(model: MorphableModel, tri_id: np.ndarray, parts: list[str]) -> n
     return (tri_id >= 0) & np.isin(model.triangle_part[np.maximum(tri_id, 0)], ids)
 
 
-def face_skin_pixels(model: MorphableModel, albedo: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def face_skin_pixels(albedo: np.ndarray, model: MorphableModel, tables: dict[str, np.ndarray]
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """(plain skin texels (P, 3), brow/lash-dark texels (Q, 3)) of a face map (R, R, 3):
     face-region texels outside the nose, mouth and eye regions; the darkest 5 % of the eye
     regions (the brows) give the lash colour."""
     small = cv2.resize(albedo, (SKIN_STATS_PX, SKIN_STATS_PX), interpolation=cv2.INTER_AREA)
-    tris = model.face_triangles()
-    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[tris], SKIN_STATS_PX, 0)
-    t = model.triangles[tris]
-    w = {k: bake_vertex_attribute(model.regions[k], t, local, bary) for k in ("face_A", "nose", "mouth", "eyes")}
-    plain = (local >= 0) & (w["face_A"] > 0.99) & (w["nose"] < 0.01) & (w["mouth"] < 0.01) & (w["eyes"] < 0.01)
-    eyes = small[(local >= 0) & (w["eyes"] > 0.5)]
+    tri, bary = tables["face_triangle"], tables["face_bary"]
+    w = {k: bake_vertex_attribute(model.regions[k], model.triangles, tri, bary) for k in ("face_A", "nose", "mouth", "eyes")}
+    plain = (tri >= 0) & (w["face_A"] > 0.99) & (w["nose"] < 0.01) & (w["mouth"] < 0.01) & (w["eyes"] < 0.01)
+    eyes = small[(tri >= 0) & (w["eyes"] > 0.5)]
     lum = luminance(eyes)
     dark = eyes[lum <= np.percentile(lum, 5)] if len(eyes) else small[plain]
     return small[plain], dark
@@ -85,44 +118,51 @@ class Tiles:
     albedo: dict[int, np.ndarray]
     normal: dict[int, np.ndarray]
     lash_alpha: np.ndarray
+    eyes: np.ndarray                # (E, E, 3) eyeball albedo, tile-0 UV space
+    eye_occlusion: np.ndarray       # (E, E, 4) RGBA, tile-0 UV space
+    skin_rgb: np.ndarray            # (3,) mean plain-skin albedo of the face map
     seam_max_8bit: dict[str, float]
 
 
-def paint_eyes(model: MorphableModel, albedo: np.ndarray, iris_rgb: np.ndarray, iris_degrees: float,
-               skin_rgb: np.ndarray) -> np.ndarray:
-    """Tile 0 with the eyeball texels painted with an iris of ``iris_rgb`` (angular radius
-    ``iris_degrees`` on the mean eyeball) over sclera, and the eye-blend / occlusion texels in
-    darkened skin (as the synthetic population paints them)."""
-    res = albedo.shape[0]
-    low = min(res, EYE_RASTER_PX)
-    parts = ["eyeball_left", "eyeball_right", "eye_blend_left", "eye_blend_right",
-             "eye_occlusion_left", "eye_occlusion_right"]
-    sel = np.flatnonzero(np.isin(model.triangle_part, [model.part_names.index(p) for p in parts]))
-    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[sel], low, 0)
-    tri_id = np.where(local >= 0, sel[np.maximum(local, 0)], -1)
-    paint = np.zeros((low, low, 3), np.float32)
+def _eye_axis(model: MorphableModel, side: str) -> tuple[np.ndarray, np.ndarray]:
+    """(centre (3,), unit optical axis (3,)) of a mean-shape eyeball (as synth.parts)."""
+    p = model.mean[np.asarray(model.vertex_sets[f"eyeball_{side}"])].astype(np.float64)
+    centre = np.linalg.lstsq(np.c_[2 * p, np.ones(len(p))], (p ** 2).sum(1), rcond=None)[0][:3]
+    outer = model.mean[model.vertex_sets[f"sclera_{side}"]].astype(np.float64)
+    apex = outer[np.argmax(outer[:, 2])]
+    return centre, (apex - centre) / np.linalg.norm(apex - centre)
+
+
+def eye_maps(model: MorphableModel, tables: dict[str, np.ndarray], iris_rgb: np.ndarray, iris_degrees: float,
+             skin_rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(eyeball albedo (E, E, 3), eye-occlusion RGBA (E, E, 4)), linear, in tile 0's UV space.
+
+    ICT lays the eyeballs and the occlusion shells over the whole of tile 0, on top of the
+    face's charts, so they get maps of their own. Eyeball: an iris of ``iris_rgb`` (angular
+    radius ``iris_degrees`` on the mean eyeball, both shells) over sclera, by the angle from
+    the optical axis (``synth.parts.eye_pattern``). Occlusion: darkened skin, opaque at the
+    lid margin fading to clear on the eyeball (its soft contact shadow)."""
     eye = EyeParams(iris_name="measured", iris_rgb=tuple(float(c) for c in iris_rgb), **EYE_DEFAULTS)
-    pos = bake_vertex_attribute(model.mean, model.triangles, tri_id, bary)
-    for side in ("left", "right"):
-        idx = np.asarray(model.vertex_sets[f"eyeball_{side}"])
-        p = model.mean[idx].astype(np.float64)
-        centre = np.linalg.lstsq(np.c_[2 * p, np.ones(len(p))], (p ** 2).sum(1), rcond=None)[0][:3]
-        outer = model.mean[model.vertex_sets[f"sclera_{side}"]].astype(np.float64)
-        apex = outer[np.argmax(outer[:, 2])]
-        axis = (apex - centre) / np.linalg.norm(apex - centre)
-        m = _part_mask(model, tri_id, [f"eyeball_{side}"])
-        paint[m] = eye_pattern(pos[m] - centre, axis, eye, iris_degrees)
-        paint[_part_mask(model, tri_id, [f"eye_blend_{side}"])] = 0.6 * skin_rgb
-        paint[_part_mask(model, tri_id, [f"eye_occlusion_{side}"])] = 0.35 * skin_rgb
-    # painted at a low resolution (the ICT eye charts are small; the rasteriser's cost grows
-    # with the map's area) and scaled up onto the face map
-    inside = (tri_id >= 0).astype(np.uint8)
-    rows, cols = nearest_inside_approx(inside > 0)
-    paint = cv2.resize(paint[rows, cols], (res, res), interpolation=cv2.INTER_LINEAR)
-    mask = cv2.resize(inside, (res, res), interpolation=cv2.INTER_NEAREST) > 0
-    out = albedo.copy()
-    out[mask] = paint[mask]
-    return out.astype(np.float32)
+    tri, bary = tables["eyes_triangle"], tables["eyes_bary"]
+    pos = bake_vertex_attribute(model.mean, model.triangles, tri, bary)
+    ball = np.zeros(tri.shape + (3,), np.float32)
+    centre, axis = _eye_axis(model, "left")
+    m = tri >= 0
+    ball[m] = eye_pattern(pos[m] - centre, axis, eye, iris_degrees)
+    rows, cols = nearest_inside_approx(m)
+    ball = ball[rows, cols]
+    # occlusion: alpha 1 at the vertices touching the lid, 0 at those farthest from it
+    occ = np.asarray(model.vertex_sets["eye_occlusion_left"])
+    p = model.mean[occ].astype(np.float64)
+    face = model.mean[np.asarray(model.vertex_sets["face"])].astype(np.float64)
+    near = face[np.linalg.norm(face - p.mean(0), axis=1) < 0.03]
+    d = np.sqrt(((p[:, None] - near[None]) ** 2).sum(-1)).min(1)
+    alpha_v = np.zeros(model.n_vertices)
+    alpha_v[occ] = 1 - (d - d.min()) / max(np.ptp(d), 1e-9)
+    otri, obary = tables["occlusion_triangle"], tables["occlusion_bary"]
+    alpha = np.clip(bake_vertex_attribute(alpha_v, model.triangles, otri, obary), 0, 1) ** 1.5
+    occlusion = np.concatenate([np.broadcast_to(0.35 * skin_rgb, alpha.shape + (3,)), alpha[..., None]], axis=-1)
+    return ball, occlusion.astype(np.float32)
 
 
 def sample(img: np.ndarray, px: np.ndarray) -> np.ndarray:
@@ -151,7 +191,8 @@ def _vertex_colour(img: np.ndarray, model: MorphableModel, tile: int, tris: np.n
     return np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], np.nan)
 
 
-def match_seam(model: MorphableModel, tile0: np.ndarray, tile1: np.ndarray) -> tuple[np.ndarray, dict[str, float]]:
+def match_seam(model: MorphableModel, tables: dict[str, np.ndarray], tile0: np.ndarray, tile1: np.ndarray
+               ) -> tuple[np.ndarray, dict[str, float]]:
     """Tile 1 corrected so every vertex with UVs in both tiles gets tile 0's colour from it."""
     n = model.n_vertices
     in0 = np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 0
@@ -172,10 +213,7 @@ def match_seam(model: MorphableModel, tile0: np.ndarray, tile1: np.ndarray) -> t
     delta[fixed] = c0[fixed] - c1[fixed]
     rhs = -(a[free][:, fixed] @ delta[fixed])
     delta[free] = spsolve(a[free][:, free].tocsc(), rhs).reshape(len(free), 3)
-    tri1 = np.flatnonzero(in1)
-    res = tile1.shape[0]
-    local, bary = uv_rasterize_numpy(model.uv, model.triangle_uv[tri1], res, 1)
-    tri_id = np.where(local >= 0, tri1[np.maximum(local, 0)], -1)
+    tri_id, bary = tables["tile1_triangle"], tables["tile1_bary"]
     corr = bake_vertex_attribute(delta, model.triangles, tri_id, bary)
     out = np.clip(tile1 + corr, 0, 1).astype(np.float32)
     # pad the corrected charts again so sampling at chart borders reads chart texels
@@ -198,13 +236,14 @@ def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0:
                iris_rgb: np.ndarray, iris_degrees: float) -> Tiles:
     """All tiles of the completed head (tile 0 at the face maps' resolution, 1-6 at the
     templates')."""
-    skin, dark = face_skin_pixels(model, albedo0)
-    skin_mean = skin.mean(0)
-    tile0 = paint_eyes(model, albedo0, iris_rgb, iris_degrees, skin_mean)
     t1 = templates["tile1"]
-    tri_id, _ = uv_rasterize_numpy(model.uv, model.triangle_uv, t1.shape[0], 1)
-    src = t1[_part_mask(model, tri_id, ["head_neck"])]
-    tile1, seam = match_seam(model, tile0, reinhard(t1, src, skin))
+    tables = templates if "tile1_triangle" in templates else uv_tables(model, t1.shape[0])
+    skin, dark = face_skin_pixels(albedo0, model, tables)
+    skin_mean = skin.mean(0)
+    tile0 = albedo0
+    eyes, occlusion = eye_maps(model, tables, iris_rgb, iris_degrees, skin_mean)
+    src = t1[_part_mask(model, tables["tile1_triangle"], ["head_neck"])]
+    tile1, seam = match_seam(model, tables, tile0, reinhard(t1, src, skin))
     albedo = {0: tile0, 1: tile1}
     for k in (2, 3, 4, 5):
         albedo[k] = templates[f"tile{k}"].astype(np.float32)
@@ -212,4 +251,5 @@ def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0:
     albedo[6] = np.broadcast_to(lash.astype(np.float32), templates["tile6"].shape).copy()
     flat = lambda r: np.broadcast_to(np.array([0, 0, 1], np.float32), (r, r, 3)).copy()  # noqa: E731
     normal = {0: normal0.astype(np.float32), **{k: flat(albedo[k].shape[0]) for k in range(1, 7)}}
-    return Tiles(albedo=albedo, normal=normal, lash_alpha=templates["tile6_alpha"], seam_max_8bit=seam)
+    return Tiles(albedo=albedo, normal=normal, lash_alpha=templates["tile6_alpha"], eyes=eyes,
+                 eye_occlusion=occlusion, skin_rgb=skin_mean, seam_max_8bit=seam)
