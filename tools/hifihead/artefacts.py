@@ -189,6 +189,19 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
             raise OSError(f"{path}: EXR write failed: {oiio.geterror()}")
 
 
+def exr_shape(path: str | Path) -> tuple[int, int, int]:
+    """(height, width, channels) of an EXR from its header (no pixels read)."""
+    path = Path(path)
+    inp = oiio.ImageInput.open(str(path))
+    if inp is None:
+        raise InputError(path, f"cannot be read as EXR ({oiio.geterror().strip() or 'missing or corrupt'})")
+    try:
+        spec = inp.spec()
+        return spec.height, spec.width, spec.nchannels
+    finally:
+        inp.close()
+
+
 def read_exr(path: str | Path) -> np.ndarray:
     """Read an EXR as float32: (H, W) for one channel, else (H, W, C)."""
     path = Path(path)

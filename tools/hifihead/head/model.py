@@ -91,9 +91,10 @@ def build(model: MorphableModel, dataset: Path, components: int | None = None,
 
 def save(out: Path, head: HeadModel) -> Path:
     with artefacts.atomic_dir(out) as tmp:
-        np.savez_compressed(tmp / "shape.npz", vertices=head.vertices, mean=head.mean.astype(np.float32),
+        # uncompressed: decompressing took half a second of every complete-head run
+        np.savez(tmp / "shape.npz", vertices=head.vertices, mean=head.mean.astype(np.float32),
                             basis=head.basis.astype(np.float32), variance=head.variance)
-        np.savez_compressed(tmp / "templates.npz", **head.templates)
+        np.savez(tmp / "templates.npz", **head.templates)
         artefacts.write_json(tmp / "head-model.json", head.manifest, FORMAT)
     return out / "head-model.json"
 

@@ -4,6 +4,7 @@ tiles (``head.json``, ``head.ply``, ``textures/``; format in /work/contract.md a
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from .. import artefacts
-from ..color import srgb_encode
+from ..color import srgb_decode, srgb_encode
 from ..errors import InputError
 from ..model import package
 from . import accessories, complete, iris, textures
@@ -20,7 +21,7 @@ from .model import load as load_head_model
 from .templates import LASH_TILE
 
 FORMAT = "hifihead.head/1"
-MAPS_NAMES = (("albedo.exr", "normal.exr"), ("albedo_2048.exr", "normal_2048.exr"))
+MAPS_NAMES = (("albedo", "normal"), ("albedo_2048", "normal_2048"))
 MIN_MAP_PX = 16
 MATERIALS = (  # name, tile, parts (those with triangles in the tile), alpha mode, own maps
     ("skin", 0, ("face",), "OPAQUE"),
@@ -46,21 +47,55 @@ class Settings:
     back_weight: float = 1.0
 
 
-def find_maps(maps: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(albedo (R, R, 3), normal (R, R, 3)) float32 of a refine-maps or regional-fit folder."""
+@dataclass
+class Maps:
+    """albedo: (R, R, 3) float32 linear tile-0 albedo; normal: (R, R, 3) unit tangent-space
+    normals, or None when the folder's normal PNG is used as it is; albedo_png, normal_png:
+    the folder's own full-size PNGs (copied into textures/, not re-encoded), or None."""
+
+    albedo: np.ndarray
+    normal: np.ndarray | None
+    albedo_png: Path | None
+    normal_png: Path | None
+
+
+def _same_size_png(path: Path, size: int) -> Path | None:
+    if not path.is_file():
+        return None
+    try:
+        h, w = artefacts.encoded_image_size(path.read_bytes(), path)
+    except InputError:
+        return None
+    return path if (h, w) == (size, size) else None
+
+
+def find_maps(maps: Path) -> Maps:
+    """The tile-0 maps of a refine-maps (albedo, normal) or regional-fit (albedo_2048,
+    normal_2048) folder. Sizes come from the EXR headers; where the folder's sRGB / (n+1)/2
+    PNGs are full size they are used (what a renderer will sample, and 4x faster to decode
+    than the float EXRs), else the EXRs are read."""
     if not maps.is_dir():
         raise InputError(maps, "maps folder not found (a refine-maps or regional-fit folder)")
     for a, n in MAPS_NAMES:
-        if (maps / a).is_file() and (maps / n).is_file():
-            albedo, normal = artefacts.read_exr(maps / a), artefacts.read_exr(maps / n)
-            for name, img in ((a, albedo), (n, normal)):
-                if img.ndim != 3 or img.shape[2] < 3 or img.shape[0] != img.shape[1] or img.shape[0] < MIN_MAP_PX:
-                    raise InputError(maps / name, f"expected a square RGB map of at least {MIN_MAP_PX} px, got {img.shape}")
-            if albedo.shape[:2] != normal.shape[:2]:
-                raise InputError(maps / n, f"normal map is {normal.shape[0]} px, the albedo {albedo.shape[0]} px")
-            nn = normal[..., :3].astype(np.float32)
-            nn /= np.maximum(np.linalg.norm(nn, axis=-1, keepdims=True), 1e-6)
-            return np.clip(albedo[..., :3], 0, 1).astype(np.float32), nn
+        if (maps / f"{a}.exr").is_file() and (maps / f"{n}.exr").is_file():
+            shapes = {name: artefacts.exr_shape(maps / f"{name}.exr") for name in (a, n)}
+            for name, (h, w, c) in shapes.items():
+                if c < 3 or h != w or h < MIN_MAP_PX:
+                    raise InputError(maps / f"{name}.exr",
+                                     f"expected a square RGB map of at least {MIN_MAP_PX} px, got {h}x{w}x{c}")
+            r = shapes[a][0]
+            if shapes[n][0] != r:
+                raise InputError(maps / f"{n}.exr", f"normal map is {shapes[n][0]} px, the albedo {r} px")
+            albedo_png, normal_png = _same_size_png(maps / f"{a}.png", r), _same_size_png(maps / f"{n}.png", r)
+            if albedo_png is not None:
+                albedo = srgb_decode(artefacts.read_image(albedo_png)[..., :3].astype(np.float32) / 255)
+            else:
+                albedo = np.clip(artefacts.read_exr(maps / f"{a}.exr")[..., :3], 0, 1).astype(np.float32)
+            normal = None
+            if normal_png is None:
+                normal = artefacts.read_exr(maps / f"{n}.exr")[..., :3].astype(np.float32)
+                normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
+            return Maps(albedo, normal, albedo_png, normal_png)
     raise InputError(maps, "no albedo.exr + normal.exr (refine-maps) nor albedo_2048.exr + normal_2048.exr "
                            "(regional-fit) in the folder")
 
@@ -89,7 +124,7 @@ def _png(img: np.ndarray) -> np.ndarray:
 def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_dir: Path, head_dir: Path,
         settings: Settings = Settings()) -> dict[str, Any]:
     """Complete the head and write OUT; returns head.json's document."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     for d, what in ((views_dir, "views"), (optimize_dir, "optimize")):
         if not d.is_dir():
@@ -103,7 +138,7 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
         raise InputError(model_dir, f"model package has {model.n_vertices} vertices, optimize's mesh.ply {len(face)}: "
                                     "another topology")
     head_model = load_head_model(head_dir, model)
-    albedo0, normal0 = find_maps(maps_dir)
+    maps = find_maps(maps_dir)
     view, used = _reference_view(views_dir, vdoc, odoc)
     image = artefacts.read_image(views_dir / view["color"])
     timings["read_s"] = time.perf_counter() - t0
@@ -132,7 +167,7 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
     inner = model.mean[model.vertex_sets["iris_left"]].astype(np.float64)
     inner_r = accessories.eyeball_sphere(inner)[1] * 1e3
     iris_deg = float(np.degrees(np.arcsin(np.clip(iris_est.radius_mm / scale / inner_r, 0.2, 0.8))))
-    tiles = textures.make_tiles(model, head_model.templates, albedo0, normal0, iris_est.colour_linear, iris_deg)
+    tiles = textures.make_tiles(model, head_model.templates, maps.albedo, maps.normal, iris_est.colour_linear, iris_deg)
     timings["textures_s"] = time.perf_counter() - t
 
     metrics = {
@@ -155,8 +190,8 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
                # the blend shell softens the eyeball / lid contact: half-transparent skin
                "eye_blend": np.concatenate([np.broadcast_to(0.6 * tiles.skin_rgb, (8, 8, 3)),
                                             np.full((8, 8, 1), 0.5)], axis=-1)}
-        flat = np.full((8, 8, 3), 0.5)
-        flat[..., 2] = 1.0
+        flat = (textures.flat_normal() + 1) * 0.5
+        copies = {"textures/tile0_albedo.png": maps.albedo_png, "textures/tile0_normal.png": maps.normal_png}
         for name, tile, parts, alpha, *maps in MATERIALS:
             a, n = f"textures/tile{tile}_albedo.png", f"textures/tile{tile}_normal.png"
             if maps:
@@ -166,11 +201,17 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
                 artefacts.write_image(tmp / a, _png(np.concatenate([rgb, img[..., 3:]], axis=-1)))
                 artefacts.write_image(tmp / n, _png(flat))
             elif tile not in written:
-                rgb = srgb_encode(tiles.albedo[tile])
-                if tile == LASH_TILE:
-                    rgb = np.concatenate([rgb, tiles.lash_alpha[..., None]], axis=-1)
-                artefacts.write_image(tmp / a, _png(rgb))
-                artefacts.write_image(tmp / n, _png((tiles.normal[tile] + 1) * 0.5))
+                if copies.get(a):
+                    shutil.copyfile(copies[a], tmp / a)          # the maps' own sRGB preview at full size
+                else:
+                    rgb = srgb_encode(tiles.albedo[tile])
+                    if tile == LASH_TILE:
+                        rgb = np.concatenate([rgb, tiles.lash_alpha[..., None]], axis=-1)
+                    artefacts.write_image(tmp / a, _png(rgb))
+                if copies.get(n):
+                    shutil.copyfile(copies[n], tmp / n)
+                else:
+                    artefacts.write_image(tmp / n, _png((tiles.normal[tile] + 1) * 0.5))
                 written.add(tile)
             materials.append({"name": name, "parts": list(parts), "tile": tile, "albedo": a, "normal": n, "alpha": alpha})
         artefacts.write_ply(tmp / "head.ply", head, model.triangles)
@@ -199,6 +240,7 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
         }
         timings["write_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t0
+        timings["total_cpu_s"] = time.process_time() - c0      # comparable on a loaded machine
         doc["timings"] = timings
         artefacts.write_json(tmp / "head.json", doc, FORMAT)
     return doc

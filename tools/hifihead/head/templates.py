@@ -19,7 +19,7 @@ from ..errors import InputError
 from ..model.package import MorphableModel
 from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy
 from ..synth import relief
-from .textures import uv_tables
+from .textures import distance_to_face, uv_tables
 
 TILES = (1, 2, 3, 4, 5, 6)
 SKIN_PARTS = ("face", "head_neck", "eye_socket_left", "eye_socket_right")
@@ -51,14 +51,11 @@ def lash_coverage(model: MorphableModel, tri_id: np.ndarray, bary: np.ndarray) -
     the direction away from the lid, tapering from root to tip. Strands are laid out from
     the geometry (distance from the lid, angle around the eye), not from ICT's UV layout."""
     alpha = np.zeros(tri_id.shape, np.float32)
-    face = np.asarray(model.vertex_sets["face"])
     for side in ("left", "right"):
         idx = np.asarray(model.vertex_sets[f"eyelashes_{side}"])
         p = model.mean[idx].astype(np.float64)
         # root distance: to the nearest face vertex, normalised per card to 0 (root) .. 1 (tip)
-        f = model.mean[face].astype(np.float64)
-        near = f[np.linalg.norm(f - p.mean(0), axis=1) < 0.03]
-        d = np.sqrt(((p[:, None] - near[None]) ** 2).sum(-1)).min(1)
+        d = distance_to_face(model, idx)
         t = np.zeros(model.n_vertices)
         t[idx] = (d - d.min()) / max(np.ptp(d), 1e-9)
         c = p.mean(0)

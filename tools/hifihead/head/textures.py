@@ -28,7 +28,7 @@ from .complete import graph_laplacian
 
 _RGB2LMS = np.array([[0.3811, 0.5783, 0.0402], [0.1967, 0.7244, 0.0782], [0.0241, 0.1288, 0.8444]])
 _LMS2LAB = np.diag([1 / np.sqrt(3), 1 / np.sqrt(6), 1 / np.sqrt(2)]) @ np.array([[1, 1, 1], [1, 1, -2], [1, -1, 0]])
-EYE_MAP_PX = 512               # eyeball and eye-occlusion maps
+EYE_MAP_PX = 256               # eyeball and eye-occlusion maps
 SKIN_STATS_PX = 256            # face-map resolution the skin statistics are taken at
 MAX_GAIN = 1.5                 # bound of Reinhard's per-channel std ratio
 SEAM_SCREENING = 0.05          # screened Laplacian: correction decays over ~1/sqrt(this) rings
@@ -38,13 +38,15 @@ EYE_DEFAULTS = dict(pupil_fraction=0.38, streaks=0.25, limbal_ring=0.5, streak_p
 
 def rgb_to_lab(rgb: np.ndarray) -> np.ndarray:
     """Linear RGB (..., 3) -> Reinhard's l-alpha-beta (..., 3)."""
-    lms = np.maximum(np.asarray(rgb, np.float32) @ _RGB2LMS.T.astype(np.float32), 1e-6)
-    return np.log10(lms) @ _LMS2LAB.T.astype(np.float32)
+    x = np.ascontiguousarray(rgb, np.float32).reshape(-1, 1, 3)
+    lms = cv2.log(np.maximum(cv2.transform(x, _RGB2LMS.astype(np.float32)), 1e-6)) / np.float32(np.log(10))
+    return cv2.transform(lms, _LMS2LAB.astype(np.float32)).reshape(np.shape(rgb))
 
 
 def lab_to_rgb(lab: np.ndarray) -> np.ndarray:
-    lms = np.power(np.float32(10.0), np.asarray(lab, np.float32) @ np.linalg.inv(_LMS2LAB).T.astype(np.float32))
-    return lms @ np.linalg.inv(_RGB2LMS).T.astype(np.float32)
+    x = np.ascontiguousarray(lab, np.float32).reshape(-1, 1, 3)
+    lms = cv2.exp(cv2.transform(x, np.linalg.inv(_LMS2LAB).astype(np.float32)) * np.float32(np.log(10)))
+    return cv2.transform(lms, np.linalg.inv(_RGB2LMS).astype(np.float32)).reshape(np.shape(lab))
 
 
 def reinhard(img: np.ndarray, src_pixels: np.ndarray, dst_pixels: np.ndarray) -> np.ndarray:
@@ -67,25 +69,49 @@ def _raster(model: MorphableModel, triangles: np.ndarray, resolution: int, tile:
     return np.where(local >= 0, triangles[np.maximum(local, 0)], -1).astype(np.int32), bary
 
 
+def distance_to_face(model: MorphableModel, idx: np.ndarray) -> np.ndarray:
+    """(len(idx),) distance (m) of mean-shape vertices to the nearest face vertex within 3 cm
+    of their centroid: how far a lash or occlusion vertex lies from the lid it grows from."""
+    p = model.mean[idx].astype(np.float64)
+    face = model.mean[np.asarray(model.vertex_sets["face"])].astype(np.float64)
+    near = face[np.linalg.norm(face - p.mean(0), axis=1) < 0.03]
+    return np.sqrt(((p[:, None] - near[None]) ** 2).sum(-1)).min(1)
+
+
 def uv_tables(model: MorphableModel, tile1_resolution: int) -> dict[str, np.ndarray]:
-    """The rasterisations the tiles need, which depend on the topology only (a head model
-    stores them: rasterising takes most of the stage's time otherwise): '<name>_triangle'
-    (R, R) int32 and '<name>_bary' (R, R, 3) float32 for 'face' (tile-0 face triangles at
-    SKIN_STATS_PX), 'eyes' (the left eyeball's outer shell: both eyes share one UV layout) and 'occlusion'
-    (the left eye occlusion) at EYE_MAP_PX, and 'tile1' (all tile-1 triangles)."""
+    """The UV-space data the tiles need, which depend on the topology only (a head model
+    stores them; rasterising would take most of the stage's time):
+
+    face_plain, face_eyes: (S, S) bool at SKIN_STATS_PX: tile-0 texels of plain skin (region
+        A outside nose, mouth and eyes) and of the eye/brow regions;
+    eyes_position (E, E, 3) float32 mean-shape position on the left eyeball's outer shell
+        (both eyes share one UV layout), eyes_inside (E, E) bool, at EYE_MAP_PX;
+    occlusion_alpha (E, E) float32: the occlusion shell's coverage, 1 at the lid margin
+        falling to 0 on the eyeball (its soft contact shadow);
+    tile1_triangle (R, R) int32, tile1_bary (R, R, 3) float32: tile 1's rasterisation."""
     part = lambda name: np.flatnonzero(model.triangle_part == model.part_names.index(name))  # noqa: E731
+    out = {}
+    tri, bary = _raster(model, model.face_triangles(), SKIN_STATS_PX, 0)
+    w = {k: bake_vertex_attribute(model.regions[k], model.triangles, tri, bary) for k in ("face_A", "nose", "mouth", "eyes")}
+    out["face_plain"] = (tri >= 0) & (w["face_A"] > 0.99) & (w["nose"] < 0.01) & (w["mouth"] < 0.01) & (w["eyes"] < 0.01)
+    out["face_eyes"] = (tri >= 0) & (w["eyes"] > 0.5)
     ball = part("eyeball_left")
     # the outer shell (cornea and wet layer, vertex set sclera_*): ICT draws it transparent
     # over the inner one, but their UVs overlap, so one map serves only one of them; opaque
     # materials show the outer shell, so the map is painted for it
     outer = ball[np.isin(model.triangles[ball], np.asarray(model.vertex_sets["sclera_left"])).all(1)]
+    tri, bary = _raster(model, outer, EYE_MAP_PX, 0)
+    rows, cols = nearest_inside_approx(tri >= 0)
+    out["eyes_position"] = bake_vertex_attribute(model.mean, model.triangles, tri, bary)[rows, cols]
+    out["eyes_inside"] = tri >= 0
+    occ = np.asarray(model.vertex_sets["eye_occlusion_left"])
+    d = distance_to_face(model, occ)
+    alpha_v = np.zeros(model.n_vertices)
+    alpha_v[occ] = 1 - (d - d.min()) / max(np.ptp(d), 1e-9)
+    tri, bary = _raster(model, part("eye_occlusion_left"), EYE_MAP_PX, 0)
+    out["occlusion_alpha"] = np.clip(bake_vertex_attribute(alpha_v, model.triangles, tri, bary), 0, 1) ** 1.5
     tile1 = np.flatnonzero(np.floor(model.uv[model.triangle_uv, 0].mean(1)) == 1)
-    out = {}
-    for name, tris, res, tile in (("face", model.face_triangles(), SKIN_STATS_PX, 0),
-                                  ("eyes", outer, EYE_MAP_PX, 0),
-                                  ("occlusion", part("eye_occlusion_left"), EYE_MAP_PX, 0),
-                                  ("tile1", tile1, tile1_resolution, 1)):
-        out[f"{name}_triangle"], out[f"{name}_bary"] = _raster(model, tris, res, tile)
+    out["tile1_triangle"], out["tile1_bary"] = _raster(model, tile1, tile1_resolution, 1)
     return out
 
 
@@ -94,19 +120,15 @@ def _part_mask(model: MorphableModel, tri_id: np.ndarray, parts: list[str]) -> n
     return (tri_id >= 0) & np.isin(model.triangle_part[np.maximum(tri_id, 0)], ids)
 
 
-def face_skin_pixels(albedo: np.ndarray, model: MorphableModel, tables: dict[str, np.ndarray]
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def face_skin_pixels(albedo: np.ndarray, tables: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """(plain skin texels (P, 3), brow/lash-dark texels (Q, 3)) of a face map (R, R, 3):
     face-region texels outside the nose, mouth and eye regions; the darkest 5 % of the eye
     regions (the brows) give the lash colour."""
     small = cv2.resize(albedo, (SKIN_STATS_PX, SKIN_STATS_PX), interpolation=cv2.INTER_AREA)
-    tri, bary = tables["face_triangle"], tables["face_bary"]
-    w = {k: bake_vertex_attribute(model.regions[k], model.triangles, tri, bary) for k in ("face_A", "nose", "mouth", "eyes")}
-    plain = (tri >= 0) & (w["face_A"] > 0.99) & (w["nose"] < 0.01) & (w["mouth"] < 0.01) & (w["eyes"] < 0.01)
-    eyes = small[(tri >= 0) & (w["eyes"] > 0.5)]
+    eyes = small[tables["face_eyes"]]
     lum = luminance(eyes)
-    dark = eyes[lum <= np.percentile(lum, 5)] if len(eyes) else small[plain]
-    return small[plain], dark
+    dark = eyes[lum <= np.percentile(lum, 5)] if len(eyes) else small[tables["face_plain"]]
+    return small[tables["face_plain"]], dark
 
 
 @dataclass
@@ -143,24 +165,10 @@ def eye_maps(model: MorphableModel, tables: dict[str, np.ndarray], iris_rgb: np.
     the optical axis (``synth.parts.eye_pattern``). Occlusion: darkened skin, opaque at the
     lid margin fading to clear on the eyeball (its soft contact shadow)."""
     eye = EyeParams(iris_name="measured", iris_rgb=tuple(float(c) for c in iris_rgb), **EYE_DEFAULTS)
-    tri, bary = tables["eyes_triangle"], tables["eyes_bary"]
-    pos = bake_vertex_attribute(model.mean, model.triangles, tri, bary)
-    ball = np.zeros(tri.shape + (3,), np.float32)
     centre, axis = _eye_axis(model, "left")
-    m = tri >= 0
-    ball[m] = eye_pattern(pos[m] - centre, axis, eye, iris_degrees)
-    rows, cols = nearest_inside_approx(m)
-    ball = ball[rows, cols]
-    # occlusion: alpha 1 at the vertices touching the lid, 0 at those farthest from it
-    occ = np.asarray(model.vertex_sets["eye_occlusion_left"])
-    p = model.mean[occ].astype(np.float64)
-    face = model.mean[np.asarray(model.vertex_sets["face"])].astype(np.float64)
-    near = face[np.linalg.norm(face - p.mean(0), axis=1) < 0.03]
-    d = np.sqrt(((p[:, None] - near[None]) ** 2).sum(-1)).min(1)
-    alpha_v = np.zeros(model.n_vertices)
-    alpha_v[occ] = 1 - (d - d.min()) / max(np.ptp(d), 1e-9)
-    otri, obary = tables["occlusion_triangle"], tables["occlusion_bary"]
-    alpha = np.clip(bake_vertex_attribute(alpha_v, model.triangles, otri, obary), 0, 1) ** 1.5
+    pos = tables["eyes_position"]
+    ball = eye_pattern(pos.reshape(-1, 3) - centre, axis, eye, iris_degrees).reshape(pos.shape).astype(np.float32)
+    alpha = tables["occlusion_alpha"]
     occlusion = np.concatenate([np.broadcast_to(0.35 * skin_rgb, alpha.shape + (3,)), alpha[..., None]], axis=-1)
     return ball, occlusion.astype(np.float32)
 
@@ -184,10 +192,8 @@ def _vertex_colour(img: np.ndarray, model: MorphableModel, tile: int, tris: np.n
     verts = model.triangles[tris].ravel()
     px = uv_to_pixel(model.uv[corners], img.shape[0], tile).astype(np.float32)
     col = sample(img, px)
-    acc = np.zeros((n, 3))
-    cnt = np.zeros(n)
-    np.add.at(acc, verts, col)
-    np.add.at(cnt, verts, 1)
+    acc = np.stack([np.bincount(verts, col[:, k], minlength=n) for k in range(3)], axis=1)
+    cnt = np.bincount(verts, minlength=n)
     return np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], np.nan)
 
 
@@ -232,13 +238,19 @@ def match_seam(model: MorphableModel, tables: dict[str, np.ndarray], tile0: np.n
     return out, {"skin_before": worst(tile1, seam & neck), "skin": worst(out, seam & neck),
                  "sockets_before": worst(tile1, seam & ~neck), "sockets": worst(out, seam & ~neck)}
 
-def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0: np.ndarray, normal0: np.ndarray,
+def flat_normal(size: int = 8) -> np.ndarray:
+    """A constant tangent-space normal map (size, size, 3): (0, 0, 1) everywhere (a map's
+    size need not match its albedo's)."""
+    return np.broadcast_to(np.array([0, 0, 1], np.float32), (size, size, 3)).copy()
+
+
+def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0: np.ndarray, normal0: np.ndarray | None,
                iris_rgb: np.ndarray, iris_degrees: float) -> Tiles:
     """All tiles of the completed head (tile 0 at the face maps' resolution, 1-6 at the
     templates')."""
     t1 = templates["tile1"]
     tables = templates if "tile1_triangle" in templates else uv_tables(model, t1.shape[0])
-    skin, dark = face_skin_pixels(albedo0, model, tables)
+    skin, dark = face_skin_pixels(albedo0, tables)
     skin_mean = skin.mean(0)
     tile0 = albedo0
     eyes, occlusion = eye_maps(model, tables, iris_rgb, iris_degrees, skin_mean)
@@ -249,7 +261,6 @@ def make_tiles(model: MorphableModel, templates: dict[str, np.ndarray], albedo0:
         albedo[k] = templates[f"tile{k}"].astype(np.float32)
     lash = np.median(dark, axis=0) if len(dark) else templates["tile6"].reshape(-1, 3).mean(0)
     albedo[6] = np.broadcast_to(lash.astype(np.float32), templates["tile6"].shape).copy()
-    flat = lambda r: np.broadcast_to(np.array([0, 0, 1], np.float32), (r, r, 3)).copy()  # noqa: E731
-    normal = {0: normal0.astype(np.float32), **{k: flat(albedo[k].shape[0]) for k in range(1, 7)}}
+    normal = {0: flat_normal() if normal0 is None else normal0.astype(np.float32), **{k: flat_normal() for k in range(1, 7)}}
     return Tiles(albedo=albedo, normal=normal, lash_alpha=templates["tile6_alpha"], eyes=eyes,
                  eye_occlusion=occlusion, skin_rgb=skin_mean, seam_max_8bit=seam)

@@ -1,0 +1,90 @@
+"""Benchmark ``hifihead complete-head``: best of N runs of the whole command (wall, incl.
+Python start-up, imports, model loading and writing) and of the stage's own
+``timings.total_s``, with the CPU time (user + sys) of each.
+
+    .venv/bin/python scripts/bench_complete_head.py [--views results/demo/views]
+        [--optimize results/demo/optimize] [--maps results/demo/refine-maps]
+        [--model models/ict] [--head-model models/head] [--runs 3]
+
+Without --maps, a MAPS folder is made from optimize's albedo.exr upsampled to --maps-px with
+flat normals, EXR and PNG as refine-maps writes them (refine-maps' maps have that size). The target (issue 12): complete-head
+<= 1 s on 2 cores. On a machine shared with other jobs, compare CPU times as well as wall
+times: the load average is printed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from hifihead import artefacts
+from hifihead.color import srgb_encode
+
+
+def make_maps(optimize: Path, out: Path, size: int) -> Path:
+    albedo = cv2.resize(artefacts.read_exr(optimize / "albedo.exr")[..., :3], (size, size), interpolation=cv2.INTER_CUBIC)
+    normal = np.zeros_like(albedo)
+    normal[..., 2] = 1
+    out.mkdir(parents=True, exist_ok=True)
+    artefacts.write_exr(out / "albedo.exr", np.clip(albedo, 0, 1))
+    artefacts.write_exr(out / "normal.exr", normal)
+    # refine-maps writes full-size PNGs beside its EXRs (contract)
+    artefacts.write_image(out / "albedo.png", np.round(srgb_encode(albedo) * 255).astype(np.uint8))
+    artefacts.write_image(out / "normal.png", np.round((normal + 1) * 127.5).astype(np.uint8))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--views", default="results/demo/views")
+    ap.add_argument("--optimize", default="results/demo/optimize")
+    ap.add_argument("--maps", default="", help="refine-maps or regional-fit folder [default: made from optimize]")
+    ap.add_argument("--maps-px", type=int, default=2048)
+    ap.add_argument("--model", default="models/ict")
+    ap.add_argument("--head-model", default="models/head")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--hifihead", default=str(Path(sys.executable).with_name("hifihead")),
+                    help="the hifihead executable to time")
+    args = ap.parse_args()
+
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        maps = Path(args.maps) if args.maps else make_maps(Path(args.optimize), Path(tmp) / "maps", args.maps_px)
+        out = Path(tmp) / "head"
+        for _ in range(args.runs):
+            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            t = time.perf_counter()
+            p = subprocess.run([args.hifihead, "complete-head", args.views, args.optimize, str(maps), "--out", str(out),
+                                "--model", args.model, "--head-model", args.head_model],
+                               capture_output=True, text=True, env=os.environ.copy())
+            wall = time.perf_counter() - t
+            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+            if p.returncode != 0:
+                sys.exit(f"complete-head failed ({p.returncode}):\n{p.stderr}")
+            timings = json.loads((out / "head.json").read_text())["timings"]
+            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
+            runs.append((wall, timings, cpu))
+    best_wall = min(runs, key=lambda r: r[0])
+    best_stage = min(runs, key=lambda r: r[1]["total_s"])
+    print(f"complete-head {args.optimize} (maps {maps.name if args.maps else f'{args.maps_px} px'}): best of {args.runs}")
+    print(f"  wall (whole command) {best_wall[0]:.2f} s  (cpu {best_wall[2]:.2f} s)   all: "
+          + ", ".join(f"{r[0]:.2f}" for r in runs))
+    print(f"  stage total_s        {best_stage[1]['total_s']:.2f} s  (cpu {best_stage[1]['total_cpu_s']:.2f} s)   all: "
+          + ", ".join(f"{r[1]['total_s']:.2f}" for r in runs))
+    print("  stage breakdown (best stage run): "
+          + ", ".join(f"{k} {v:.2f}" for k, v in best_stage[1].items() if not k.startswith("total")))
+    print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+
+
+if __name__ == "__main__":
+    main()
