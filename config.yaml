@@ -61,8 +61,10 @@ head:
   out: models/head
   template_resolution: 512   # UV tiles 1-6
   seed: 0                    # templates' skin mottling
-  ridge: 1.0                 # regression prior (1: a 1 mm residual weighs one std of a mode)
-  back_weight: 1.0           # reference back head on B vs the face on D (0: fit D alone)
+  ridge: 3.0                 # regression prior (1: a 1 mm residual weighs one std of a mode)
+  # reference back head (population mean) on B vs the face on D: the paper's variant is 1;
+  # 0 (D alone) is closer to the truth on B and C and creases less (docs/head.md)
+  back_weight: 0.0
 
 # build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
 build_3dmm:

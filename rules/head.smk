@@ -41,8 +41,8 @@ rule complete_head:
     output:
         head=directory(f"{RESULTS}/{{capture}}/head"),
     params:
-        ridge=HEAD.get("ridge", 1.0),
-        back_weight=HEAD.get("back_weight", 1.0),
+        ridge=HEAD.get("ridge", 3.0),
+        back_weight=HEAD.get("back_weight", 0.0),
     log:
         f"logs/{{capture}}/complete_head.log",
     threads: 1

@@ -5,7 +5,9 @@ Regions (``model.regions``): A = the fitted face (what the RGB-D fit constrains)
 B = back head and neck, C = the intermediate band (ears, temples, forehead top, under the
 jaw) including D, D = the part of A within ~12 mm of the rest. The regression targets are
 the fitted face on D and a reference back head on B (the head model's mean: the paper keeps
-B at a reference shape so accessories such as hair fit every head).
+B at a reference shape so accessories such as hair fit every head), weighted by
+``back_weight``. The default 0 fits D alone: on held-out heads and captures it is closer to
+the truth on B and C and the join creases less than with the reference (docs/head.md).
 
 The regressed shape matches the face on D only in the least-squares sense, so A and C \\ D
 would meet with a small step. The residual on D is carried into C \\ D by a biharmonic
@@ -69,8 +71,8 @@ def biharmonic_extension(laplacian: sparse.csr_matrix, known: np.ndarray, values
     return splu(q[:nu, :nu].tocsc()).solve(-(q[:nu, nu:] @ values))
 
 
-def complete(model: MorphableModel, head: HeadModel, face: np.ndarray, ridge: float = 1.0,
-             back_weight: float = 1.0) -> Completion:
+def complete(model: MorphableModel, head: HeadModel, face: np.ndarray, ridge: float = 3.0,
+             back_weight: float = 0.0) -> Completion:
     """Complete the fitted head ``face`` (N, 3) model coordinates: B u C from the head model
     regressed on B u D, A kept, the D residual extended biharmonically over C \\ D."""
     r = model.regions

@@ -43,8 +43,8 @@ class Settings:
     """ridge: head-model regression prior (1 = a 1 mm residual weighs one std of a mode);
     back_weight: weight of the reference back head on B relative to the face on D."""
 
-    ridge: float = 1.0
-    back_weight: float = 1.0
+    ridge: float = 3.0
+    back_weight: float = 0.0
 
 
 @dataclass

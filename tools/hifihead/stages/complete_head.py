@@ -16,10 +16,11 @@ import click
               help="Model package (the topology of optimize's mesh).")
 @click.option("--head-model", "head_dir", type=click.Path(path_type=Path), default=Path("models/head"),
               show_default=True, help="Head model of 'hifihead model build-head'.")
-@click.option("--ridge", type=float, default=1.0, show_default=True,
+@click.option("--ridge", type=float, default=3.0, show_default=True,
               help="Head-model regression prior (1: a 1 mm residual weighs one std of a mode).")
-@click.option("--back-weight", type=float, default=1.0, show_default=True,
-              help="Weight of the reference back head on region B against the face on D (0: face only).")
+@click.option("--back-weight", type=float, default=0.0, show_default=True,
+              help="Weight of a reference back head (the population mean) on region B against the face on D "
+                   "(the paper's variant: 1; see docs/head.md).")
 def complete_head(views: Path, optimize: Path, maps: Path, out: Path, model_dir: Path, head_dir: Path,
                   ridge: float, back_weight: float) -> None:
     """Complete the fitted head of OPTIMIZE into a full head with eyes, teeth and textures.
