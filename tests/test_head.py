@@ -46,22 +46,24 @@ def test_head_model_spans_its_population(ict_model, population, head_dir):
     assert np.abs(fit - v[hm.vertices]).max() < 1e-5          # a training head is in the span
 
 
-def test_completion_keeps_the_face_and_joins_smoothly(ict_model, head_dir, fitted):
+def test_completion_keeps_the_face_and_joins_smoothly(ict_model, population, head_dir):
     hm = head_model.load(head_dir, ict_model)
-    _, face = fitted
-    done = complete.complete(ict_model, hm, face)
+    head = artefacts.read_ply(population / "subjects" / "0001" / "mesh.ply")["vertices"].astype(np.float64)
     a = ict_model.regions["face_A"] > 0
+    # a fitted face the head model cannot follow exactly: the whole face 2 mm forward
+    face = head.copy()
+    face[a, 2] += 0.002
+    done = complete.complete(ict_model, hm, face)
     assert np.array_equal(done.vertices[a], face[a])
-    # no crease: the border's largest dihedral angle is within 5 deg of the fitted head's own
-    assert complete.seam_angle_deg(ict_model, done.vertices) < complete.seam_angle_deg(ict_model, face) + 5
+    joined = complete.seam_angle_deg(ict_model, done.vertices)
+    # no crease: the border's largest dihedral angle stays within 3 deg of the head's own
+    assert joined < complete.seam_angle_deg(ict_model, head) + 3
     # without the biharmonic join the regressed shape leaves a step at the border
     b = hm.vertices
-    rest = (ict_model.regions["intermediate_C"][b] > 0) & ~(ict_model.regions["overlap_D"][b] > 0)
     raw = face.copy()
     raw[b] = hm.mean + np.tensordot(done.coefficients, hm.basis, axes=1)
     raw[a] = face[a]
-    assert complete.seam_angle_deg(ict_model, raw) > complete.seam_angle_deg(ict_model, done.vertices)
-    assert rest.any()
+    assert complete.seam_angle_deg(ict_model, raw) > joined + 5
 
 
 def test_eyes_clear_the_lids_and_the_test_can_fail(ict_model, fitted):
