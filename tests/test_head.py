@@ -184,3 +184,15 @@ def test_bad_input_one_error_line(run_cli, ict_model, ict_model_dir, head_dir, f
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:")
     assert not out.exists()
+
+
+def test_views_without_iris_points_get_a_default_iris(run_cli, ict_model, ict_model_dir, head_dir, fitted, tmp_path):
+    views, opt, maps = _inputs(ict_model, ict_model_dir, fitted, tmp_path)
+    doc = artefacts.read_json(views / "views.json")
+    doc["views"][0]["landmarks"]["points2d"] = doc["views"][0]["landmarks"]["points2d"][:68]
+    artefacts.write_json(views / "views.json", doc)
+    out = tmp_path / "head"
+    r = run_cli("complete-head", views, opt, maps, "--out", out, "--model", ict_model_dir, "--head-model", head_dir)
+    assert r.exit_code == 0, r.output
+    head = artefacts.read_json(out / "head.json", "hifihead.head/1")
+    assert head["notes"] and head["iris"]["radius_mm"] == 6.0

@@ -10,7 +10,9 @@ import numpy as np
 from ..color import srgb_decode
 from ..errors import InputError
 
-IRIS_LANDMARKS = (range(468, 473), range(473, 478))   # (centre, 4 boundary points) x 2 eyes
+IRIS_LANDMARKS = (range(468, 473), range(473, 478))   # (centre, 4 boundary points): right, left eye
+DEFAULT_COLOUR = (0.11, 0.05, 0.02)     # brown (synth.parts.IRIS_COLORS), when no iris is seen
+DEFAULT_RADIUS_MM = 6.0                 # a typical adult iris
 # optimize's irradiance basis (render.deferred.sh_basis, scaled so H_0 = 1), in numpy: this
 # stage does not import torch
 _K = 0.886227 * 0.282095

@@ -160,8 +160,14 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
     m2c = np.asarray(used["model_to_camera"], np.float64).reshape(4, 4)
     depths = np.array([(m2c[:3, :3] @ eyes[s].centre + m2c[:3, 3])[2] for s in ("right", "left")])
     normal_cam = m2c[:3, :3] @ np.array([0.0, 0.0, 1.0])
-    iris_est = iris.estimate(image, np.asarray(view["landmarks"]["points2d"]), float(view["color_intrinsics"]["fx"]),
-                             depths, np.asarray(used["sh"]), normal_cam / np.linalg.norm(normal_cam), views_dir)
+    points = np.asarray((view.get("landmarks") or {}).get("points2d") or np.zeros((0, 2)), np.float64)
+    notes = []
+    if len(points) >= 478:
+        iris_est = iris.estimate(image, points, float(view["color_intrinsics"]["fx"]), depths,
+                                 np.asarray(used["sh"]), normal_cam / np.linalg.norm(normal_cam), views_dir)
+    else:                                   # views from a detector without iris points
+        iris_est = iris.Iris(colour_linear=np.asarray(iris.DEFAULT_COLOUR), radius_mm=iris.DEFAULT_RADIUS_MM, radius_px=[])
+        notes.append(f"front view has {len(points)} landmarks, not MediaPipe's 478: default iris colour and size")
     # the iris's angular size on the mean eyeball the eye texture is painted on
     scale = float(np.cbrt(np.linalg.det(eyes["left"].transform[:3, :3])))
     inner = model.mean[model.vertex_sets["iris_left"]].astype(np.float64)
@@ -236,6 +242,7 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
             "materials": materials,
             "settings": {"ridge": settings.ridge, "back_weight": settings.back_weight},
             "metrics": metrics,
+            "notes": notes,
             "files": {"mesh": "head.ply", "textures": "textures/"},
         }
         timings["write_s"] = time.perf_counter() - t
