@@ -229,6 +229,28 @@ def jaw_pivot(model: MorphableModel, weight: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(m, rhs, rcond=None)[0]
 
 
+TONGUE_MIN_MM = 4.0          # lower gums_tongue vertices this far from every lower tooth: tongue
+
+
+def mouth_sets(model: MorphableModel, weight: np.ndarray) -> dict[str, np.ndarray]:
+    """Vertex ids (sorted) of 'upper' (skull: upper teeth and gums), 'lower' (jaw: lower
+    teeth, lower gums, tongue) and 'tongue' (lower gums_tongue vertices more than
+    TONGUE_MIN_MM from every lower tooth: the gums hug the teeth, the tongue lies inside
+    the arch) among teeth and gums_tongue."""
+    idx = np.concatenate([model.vertex_sets["teeth"], model.vertex_sets["gums_tongue"]])
+    lower = idx[weight[idx] > 0.5]
+    teeth = np.asarray(model.vertex_sets["teeth"])
+    lower_teeth = model.mean[teeth[weight[teeth] > 0.5]].astype(np.float64)
+    gums = np.asarray(model.vertex_sets["gums_tongue"])
+    gums = gums[weight[gums] > 0.5]
+    p = model.mean[gums].astype(np.float64)
+    d = np.full(len(p), np.inf)
+    for i in range(0, len(p), 256):                   # nearest lower tooth, in blocks
+        d[i:i + 256] = np.sqrt(((p[i:i + 256, None] - lower_teeth[None]) ** 2).sum(-1)).min(1)
+    return {"upper": np.sort(idx[weight[idx] <= 0.5]), "lower": np.sort(lower),
+            "tongue": np.sort(gums[d > TONGUE_MIN_MM * 1e-3])}
+
+
 def place_teeth(model: MorphableModel, head: np.ndarray, max_mm: float = 6.0) -> tuple[np.ndarray, Teeth]:
     """The head with teeth and gums_tongue placed (N, 3), and the Teeth record."""
     lm = np.asarray(model.vertex_sets["landmarks68"])

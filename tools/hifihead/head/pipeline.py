@@ -154,6 +154,7 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
         placed, eyes[side] = accessories.place_eye(model, head, side)
         head[np.asarray(model.vertex_sets[f"eyeball_{side}"])] = placed
     head, teeth = accessories.place_teeth(model, head)
+    mouth = accessories.mouth_sets(model, teeth.jaw_weight)
     timings["accessories_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -232,9 +233,10 @@ def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_di
                 **{f"eyeball_{s}": {"centre": eyes[s].centre.tolist(), "radius_m": eyes[s].radius_m,
                                     "transform": eyes[s].transform.ravel().tolist()} for s in ("left", "right")},
                 "teeth_upper": {"transform": teeth.upper.ravel().tolist(), "pivot": teeth.pivot.tolist(),
-                                "moves_with": "skull"},
+                                "moves_with": "skull", "vertices": mouth["upper"].tolist()},
                 "teeth_lower": {"transform": teeth.lower.ravel().tolist(), "pivot": teeth.pivot.tolist(),
-                                "moves_with": "jaw"},
+                                "moves_with": "jaw", "vertices": mouth["lower"].tolist()},
+                "tongue": {"moves_with": "jaw", "vertices": mouth["tongue"].tolist()},
             },
             "jaw_pivot": teeth.pivot.tolist(),
             "iris": {"colour_linear": iris_est.colour_linear.tolist(), "radius_mm": iris_est.radius_mm,
