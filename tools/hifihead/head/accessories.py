@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from ..model.package import MorphableModel
 from ..render.zbuffer import rasterize
@@ -243,10 +244,7 @@ def mouth_sets(model: MorphableModel, weight: np.ndarray) -> dict[str, np.ndarra
     lower_teeth = model.mean[teeth[weight[teeth] > 0.5]].astype(np.float64)
     gums = np.asarray(model.vertex_sets["gums_tongue"])
     gums = gums[weight[gums] > 0.5]
-    p = model.mean[gums].astype(np.float64)
-    d = np.full(len(p), np.inf)
-    for i in range(0, len(p), 256):                   # nearest lower tooth, in blocks
-        d[i:i + 256] = np.sqrt(((p[i:i + 256, None] - lower_teeth[None]) ** 2).sum(-1)).min(1)
+    d, _ = cKDTree(lower_teeth).query(model.mean[gums].astype(np.float64))
     return {"upper": np.sort(idx[weight[idx] <= 0.5]), "lower": np.sort(lower),
             "tongue": np.sort(gums[d > TONGUE_MIN_MM * 1e-3])}
 
