@@ -22,6 +22,7 @@ include: "rules/build_3dmm.smk"
 include: "rules/score.smk"
 include: "rules/report.smk"
 include: "rules/export.smk"
+include: "rules/head.smk"
 
 
 rule all:

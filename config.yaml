@@ -59,6 +59,18 @@ optimize:
     feature_weight: 3.0    # nose, mouth and eye regions count this much
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)
 
+# complete-head: the head model (`hifihead model build-head`: plain PCA over regions B u C
+# of the albedo population's full heads, and the UV-tile templates) and its regression to
+# each fitted face (`hifihead complete-head`).
+head:
+  out: models/head
+  template_resolution: 512   # UV tiles 1-6
+  seed: 0                    # templates' skin mottling
+  ridge: 3.0                 # regression prior (1: a 1 mm residual weighs one std of a mode)
+  # reference back head (population mean) on B vs the face on D: the paper's variant is 1;
+  # 0 (D alone) is closer to the truth on B and C and creases less (docs/head.md)
+  back_weight: 0.0
+
 # build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
 build_3dmm:
   population: data/population
