@@ -14,9 +14,10 @@ rule head_model:
     output:
         model=directory(HEAD_MODEL_DIR),
     params:
-        population=ALBEDO_POPULATION,
+        population=lambda wc, input: str(Path(input.index).parent),
         resolution=HEAD.get("template_resolution", 512),
         seed=HEAD.get("seed", 0),
+        hifihead=HIFIHEAD,
     log:
         "logs/head/head_model.log",
     # 50 meshes x 5k vertices and six template tiles: ~1 s, 0.4 GB
@@ -27,7 +28,7 @@ rule head_model:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} model build-head {params.population:q} --out {output.model:q} --model {input.model:q} "
+        "{params.hifihead} model build-head {params.population:q} --out {output.model:q} --model {input.model:q} "
         "--template-resolution {params.resolution} --seed {params.seed} > {log:q} 2>&1"
 
 
@@ -43,6 +44,7 @@ rule complete_head:
     params:
         ridge=HEAD.get("ridge", 3.0),
         back_weight=HEAD.get("back_weight", 0.0),
+        hifihead=HIFIHEAD,
     log:
         f"logs/{{capture}}/complete_head.log",
     threads: 1
@@ -52,6 +54,6 @@ rule complete_head:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} complete-head {input.views:q} {input.optimize:q} {input.maps:q} --out {output.head:q} "
+        "{params.hifihead} complete-head {input.views:q} {input.optimize:q} {input.maps:q} --out {output.head:q} "
         "--model {input.model:q} --head-model {input.head_model:q} --ridge {params.ridge} "
         "--back-weight {params.back_weight} > {log:q} 2>&1"
