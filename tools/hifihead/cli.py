@@ -25,6 +25,7 @@ STAGES = {
     "baseline": ("baseline", "baseline"),
     "score": ("score", "score"),
     "build-3dmm": ("build_3dmm", "build_3dmm"),
+    "rig": ("rig", "rig"),
 }
 
 
