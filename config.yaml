@@ -64,6 +64,12 @@ build_3dmm:
   n_generated: 100000
   out: models/augmented
 
+# rig: the ARKit blendshapes (hifihead rig). method: how ICT's expression shapes reach the
+# completed head: additive (ICT's offsets as they are; seals lids and lips best, docs/rig.md)
+# or deformation-transfer.
+rig:
+  method: additive
+
 # Captures to process: name -> input files and how to read them.
 captures:
   demo:

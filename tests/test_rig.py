@@ -160,14 +160,17 @@ def test_merged_and_tongue(model, far_rigs):
     assert np.abs(tongue[a.tongue][root]).max() == 0
 
 
-@pytest.mark.parametrize("method", build.METHODS)
-def test_far_head_lids_close_and_lips_seal(model, far_rigs, method):
+def test_far_head_lids_close_and_lips_seal(model, far_rigs):
     from hifihead.rig.evaluate import rig_metrics
+    from hifihead.rig.pipeline import DEFAULT_METHOD
     v, _, rigs = far_rigs
-    m = rig_metrics(model, rigs[method], v)
-    assert max(m["lid_gap_mm"].values()) <= 0.5
-    assert m["lip_gap_mm"]["mouthClose"] <= 1.0
-    assert m["eye_penetration_mm"]["eyeBlinkLeft"] <= 0.3
+    m = {k: rig_metrics(model, r, v) for k, r in rigs.items()}
+    chosen = m[DEFAULT_METHOD]
+    assert max(chosen["lid_gap_mm"].values()) <= 0.5          # measured 0.0 / 0.1
+    assert chosen["lip_gap_mm"]["mouthClose"] <= 0.6            # measured 0.29
+    assert chosen["eye_penetration_mm"]["eyeBlinkLeft"] <= 0.3
+    # why the additive basis is the default: transferred shapes seal the lips worse
+    assert m["additive"]["lip_gap_mm"]["mouthClose"] < m["deformation-transfer"]["lip_gap_mm"]["mouthClose"]
 
 
 def test_stage_writes_the_folder(model, model_dir, tmp_path):

@@ -10,7 +10,10 @@ a target moves them, rigidly:
 - eyeBlink: ICT's blink leaves a slit (0.9 mm on its own mean head); the upper lid's blink
   motion (weight 1 up to 4 rings from the eye hole, fading to 0 at anatomy.LID_RINGS; lashes
   and lid parts carried) is scaled by the first of LID_OVERCLOSE that closes the gap to
-  LID_GAP_GOAL_MM, measured on this head (measures.lid_gap_mm);
+  LID_GAP_GOAL_MM, measured on this head (measures.lid_gap_mm), else by the one that leaves
+  the smallest gap (lids that pass each other measure open again);
+- mouthClose: likewise scaled (the first of LIP_OVERCLOSE) until, with jawOpen at 1, the lips
+  are within LIP_GAP_GOAL_MM (measures.lip_gap_mm);
 - tongueOut: the tongue's front pushed forward, smoothly from its root, so that with jawOpen
   at 1 its tip passes the middle of the incisors' opening and ends TONGUE_REACH_M in front
   of the lower lip.
@@ -36,6 +39,8 @@ TONGUE_FIXED = 0.35        # back share of the tongue's length that tongueOut le
 TONGUE_REACH_M = 0.012     # tongue tip beyond the lower lip's front at jawOpen + tongueOut
 LID_GAP_GOAL_MM = 0.25     # eyeBlink's upper lid is lowered further until the gap is this small
 LID_OVERCLOSE = np.arange(1.0, 1.301, 0.025)   # upper-lid blink scales tried, in order
+LIP_GAP_GOAL_MM = 0.3      # mouthClose (with jawOpen) is strengthened until the lips are this close
+LIP_OVERCLOSE = np.arange(1.0, 1.301, 0.025)
 
 
 @dataclass
@@ -48,7 +53,7 @@ class Rig:
     jaw_pivot: np.ndarray
     jaw_pivot_source: str
     gaze_deg: dict[str, float]
-    lid_scale: dict[str, float]
+    lid_scale: dict[str, float]       # left, right: eyeBlink's upper-lid scale; mouth: mouthClose's
     table: dict[str, arkit.Source]
     notes: list[str] = field(default_factory=list)
 
@@ -133,13 +138,28 @@ def close_lids(anat: Anatomy, neutral: np.ndarray, blink: np.ndarray, side: str,
     up = anat.upper_lid[side]
     w[up] = np.clip((LID_RINGS - anat.lid_ring[up]) / (LID_RINGS - 4), 0.0, 1.0)
     w[anat.attached] = transfer.carry(anat.attached, anat.skin, neutral, w[None, :, None])[0, :, 0]
-    gap = np.inf
+    best = (np.inf, 1.0)
     for beta in LID_OVERCLOSE:
-        target = blink * (1 + (beta - 1) * w)[:, None]
-        gap = measures.lid_gap_mm(neutral + target, anat, eye_triangles, side)
+        gap = measures.lid_gap_mm(neutral + blink * (1 + (beta - 1) * w)[:, None], anat, eye_triangles, side)
+        best = min(best, (gap, beta))
         if gap <= LID_GAP_GOAL_MM:
             break
-    return target, float(beta), gap
+    gap, beta = best
+    return blink * (1 + (beta - 1) * w)[:, None], float(beta), gap
+
+
+def close_lips(anat: Anatomy, neutral: np.ndarray, jaw_open: np.ndarray, close: np.ndarray,
+               face_triangles: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The mouthClose target (N, 3) scaled until the lips meet at jawOpen + mouthClose;
+    returns (target, scale used, lip gap mm)."""
+    best = (np.inf, 1.0)
+    for beta in LIP_OVERCLOSE:
+        gap = measures.lip_gap_mm(neutral + jaw_open + beta * close, anat, face_triangles)
+        best = min(best, (gap, beta))
+        if gap <= LIP_GAP_GOAL_MM:
+            break
+    gap, beta = best
+    return beta * close, float(beta), gap
 
 
 def build(model: MorphableModel, neutral: np.ndarray, method: str, eye_centres: dict[str, np.ndarray],
@@ -155,7 +175,13 @@ def build(model: MorphableModel, neutral: np.ndarray, method: str, eye_centres: 
     skin_off = ict.copy()
     if method == "deformation-transfer":
         dt = transfer.prepare(neutral, anat.skin_triangles, transfer.still_vertices(ict))
-        solved = dt.solve(model.mean.astype(np.float64), model.mean.astype(np.float64)[None] + ict)
+        # mouthClose only means something on top of jawOpen: transfer the combined pose and
+        # take jawOpen's transfer off it, so that the two still cancel at the lips
+        combo = ict[sources.index("jawOpen")] + ict[sources.index("mouthClose")]
+        mean = model.mean.astype(np.float64)
+        solved = dt.solve(mean, mean[None] + np.concatenate([ict, combo[None]]))
+        solved, combo_solved = solved[:-1], solved[-1]
+        solved[sources.index("mouthClose")] = combo_solved - solved[sources.index("jawOpen")]
         skin_off[:, anat.skin] = solved[:, anat.skin]
         correction = solved - ict
         skin_off[:, anat.attached] = ict[:, anat.attached] + transfer.carry(anat.attached, anat.skin, neutral, correction)
@@ -187,6 +213,8 @@ def build(model: MorphableModel, neutral: np.ndarray, method: str, eye_centres: 
         targets[i], lid_scale[side], _ = close_lids(anat, neutral, targets[i], side,
                                                     part_triangles(model, [f"eyeball_{side}"]))
     jaw_open = targets[arkit.ARKIT_NAMES.index("jawOpen")]
+    i = arkit.ARKIT_NAMES.index("mouthClose")
+    targets[i], lid_scale["mouth"], _ = close_lips(anat, neutral, jaw_open, targets[i], part_triangles(model, ["face"]))
     targets[arkit.ARKIT_NAMES.index("tongueOut"), anat.tongue] = _tongue_out(anat, neutral, jaw_open)
     return Rig(targets=targets.astype(np.float32), method=method, eye_centres=eye_centres, jaw_pivot=pivot,
                jaw_pivot_source=pivot_source,

@@ -26,7 +26,7 @@ from .measures import sphere_fit
 FORMAT = "hifihead.rig/1"
 HEAD_FORMAT = "hifihead.head/1"
 # Chosen by scripts/eval_rig.py (docs/rig.md): see the numbers there.
-DEFAULT_METHOD = "deformation-transfer"
+DEFAULT_METHOD = "additive"
 
 
 def _vec(doc: dict, *keys) -> np.ndarray | None:
@@ -111,7 +111,7 @@ def run(head_dir: Path, out: Path, model_dir: Path, method: str = DEFAULT_METHOD
     timings["build_s"] = time.perf_counter() - t
     t = time.perf_counter()
     metrics = rig_metrics(model, rig, neutral)
-    metrics["lid_overclose"] = rig.lid_scale
+    metrics["overclose"] = rig.lid_scale
     timings["metrics_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

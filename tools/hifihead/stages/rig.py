@@ -12,7 +12,7 @@ import click
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder to write (replaced if present).")
 @click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
               help="ICT model package whose expression shapes are transferred.")
-@click.option("--method", type=click.Choice(["deformation-transfer", "additive"]), default="deformation-transfer",
+@click.option("--method", type=click.Choice(["additive", "deformation-transfer"]), default="additive",
               show_default=True, help="How ICT's shapes reach this head (docs/rig.md: chosen by measurement).")
 def rig(head: Path, out: Path, model_dir: Path, method: str) -> None:
     """Transfer ICT's FACS expression shapes to the completed head in HEAD (a complete-head

@@ -1,0 +1,27 @@
+# rig: the 52 ARKit blendshapes of the completed head (hifihead rig), from ICT's expression
+# shapes. config.yaml rig.method: additive (chosen by scripts/eval_rig.py, see docs/rig.md)
+# or deformation-transfer. Not in rule all until complete_head (rules/head.smk) is included:
+#   snakemake results/demo/rig --cores 2
+
+RIG = config.get("rig") or {}
+
+
+rule rig:
+    input:
+        head=f"{RESULTS}/{{capture}}/head",
+        model=MODEL_DIR,
+    output:
+        rig=directory(f"{RESULTS}/{{capture}}/rig"),
+    log:
+        f"logs/{{capture}}/rig.log",
+    params:
+        method=RIG.get("method", "additive"),
+    threads: 2
+    resources:
+        mem_mb=2000,
+        runtime=5,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{HIFIHEAD} rig {input.head:q} --out {output.rig:q} --model {input.model:q} "
+        "--method {params.method} > {log:q} 2>&1"
