@@ -15,6 +15,7 @@ rule rig:
     log:
         f"logs/{{capture}}/rig.log",
     params:
+        hifihead=HIFIHEAD,
         method=RIG.get("method", "additive"),
     threads: 2
     resources:
@@ -23,5 +24,5 @@ rule rig:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} rig {input.head:q} --out {output.rig:q} --model {input.model:q} "
+        "{params.hifihead} rig {input.head:q} --out {output.rig:q} --model {input.model:q} "
         "--method {params.method} > {log:q} 2>&1"

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
@@ -53,9 +52,21 @@ def hat_gradients(v: np.ndarray, tri: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.einsum("ik,fkj->fij", d, pinv), area
 
 
-@numba.njit(cache=True)
+_SUBSTITUTE = None
+
+
 def _substitute(indptr, indices, data, b, lower):
-    """In place: b <- T^-1 b for a CSR triangular T (unit diagonal when lower), b (n, k)."""
+    """In place: b <- T^-1 b for a CSR triangular T (unit diagonal when lower), b (n, k).
+    numba-compiled on first use (the additive rig never pays for importing numba)."""
+    global _SUBSTITUTE
+    if _SUBSTITUTE is None:
+        import numba
+
+        _SUBSTITUTE = numba.njit(cache=True)(_substitute_py)
+    _SUBSTITUTE(indptr, indices, data, b, lower)
+
+
+def _substitute_py(indptr, indices, data, b, lower):
     n, k = b.shape
     rows = range(n) if lower else range(n - 1, -1, -1)
     for i in rows:
