@@ -12,8 +12,9 @@ a target moves them, rigidly:
   and lid parts carried) is scaled by the first of LID_OVERCLOSE that closes the gap to
   LID_GAP_GOAL_MM, measured on this head (measures.lid_gap_mm), else by the one that leaves
   the smallest gap (lids that pass each other measure open again);
-- mouthClose: likewise scaled (the first of LIP_OVERCLOSE) until, with jawOpen at 1, the lips
-  are within LIP_GAP_GOAL_MM (measures.lip_gap_mm);
+- mouthClose: likewise scaled (the first of LIP_OVERCLOSE, stronger then weaker) until, with
+  jawOpen at 1, the lips are within LIP_GAP_GOAL_MM (measures.lip_gap_mm), else the scale
+  with the smallest gap;
 - tongueOut: the tongue's front pushed forward, smoothly from its root, so that with jawOpen
   at 1 its tip passes the middle of the incisors' opening and ends TONGUE_REACH_M in front
   of the lower lip.
@@ -40,7 +41,7 @@ TONGUE_REACH_M = 0.012     # tongue tip beyond the lower lip's front at jawOpen 
 LID_GAP_GOAL_MM = 0.25     # eyeBlink's upper lid is lowered further until the gap is this small
 LID_OVERCLOSE = np.arange(1.0, 1.301, 0.025)   # upper-lid blink scales tried, in order
 LIP_GAP_GOAL_MM = 0.3      # mouthClose (with jawOpen) is strengthened until the lips are this close
-LIP_OVERCLOSE = np.arange(1.0, 1.301, 0.025)
+LIP_OVERCLOSE = np.r_[np.arange(1.0, 1.301, 0.025), np.arange(0.975, 0.899, -0.025)]  # weaker last
 
 
 @dataclass
