@@ -196,8 +196,21 @@ def test_bad_input_one_error_line_nothing_written(model, model_dir, tmp_path, ru
     artefacts.write_ply(short / "head.ply", model.mean[:1000], None)
     r = run_cli("rig", short, "--out", out, "--model", model_dir)
     assert r.exit_code == 2 and "1000 vertices" in r.output and r.output.strip().count("\n") == 0
-    other = tmp_path / "other_model"
-    other.mkdir()
-    r = run_cli("rig", short, "--out", out, "--model", other)
+    empty = tmp_path / "empty_model"
+    empty.mkdir()
+    r = run_cli("rig", short, "--out", out, "--model", empty)
     assert r.exit_code == 2 and r.output.startswith("error:")
+    # a model package of another topology (a 4-vertex tetrahedron, one expression)
+    tet = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float32)
+    tri = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]], np.int32)
+    other = package.MorphableModel(
+        mean=tet, triangles=tri, uv=np.zeros((4, 2), np.float32), triangle_uv=tri, triangle_part=np.zeros(4, np.int16),
+        polygon_of_triangle=np.arange(4, dtype=np.int32), part_names=["face"], identity=np.zeros((1, 4, 3), np.float32),
+        expressions=np.zeros((1, 4, 3), np.float32), expression_names=["smile"], vertex_sets=model.vertex_sets,
+        regions={}, symmetry=np.arange(4, dtype=np.int32),
+        manifest={**model.manifest, "n_vertices": 4, "n_triangles": 4,
+                  "expressions": {**model.manifest["expressions"], "count": 1, "names": ["smile"], "arkit_names": [None]}})
+    package.save(other, tmp_path / "tet", {})
+    r = run_cli("rig", short, "--out", out, "--model", tmp_path / "tet")
+    assert r.exit_code == 2 and "not ICT's topology" in r.output and r.output.strip().count("\n") == 0
     assert not out.exists()
