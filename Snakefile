@@ -23,6 +23,7 @@ include: "rules/score.smk"
 include: "rules/report.smk"
 include: "rules/export.smk"
 include: "rules/head.smk"
+include: "rules/rig.smk"
 
 
 rule all:

@@ -31,6 +31,7 @@ STAGES = {
     "build-3dmm": ("build_3dmm", "build_3dmm"),
     "report": ("report", "report"),
     "export": ("export", "export"),
+    "rig": ("rig", "rig"),
 }
 
 
