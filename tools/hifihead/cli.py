@@ -26,12 +26,12 @@ STAGES = {
     "fit-init": ("fit_init", "fit_init"),
     "optimize": ("optimize", "optimize"),
     "complete-head": ("complete_head", "complete_head"),
+    "rig": ("rig", "rig"),
+    "export": ("export", "export"),
+    "report": ("report", "report"),
     "baseline": ("baseline", "baseline"),
     "score": ("score", "score"),
     "build-3dmm": ("build_3dmm", "build_3dmm"),
-    "report": ("report", "report"),
-    "export": ("export", "export"),
-    "rig": ("rig", "rig"),
 }
 
 
