@@ -78,3 +78,56 @@ def build_albedo(dataset: Path, out: Path, resolution: int, components: int | No
     path = albedo.save(out, mean, basis, var, source, half=not full)
     click.echo(f"wrote {path}: {len(basis)} components at {resolution} px "
                f"({100 * float(var[:min(10, len(var))].sum() / max(var.sum(), 1e-30)):.1f}% variance in the first 10)")
+
+
+@model.command("train-refine")
+@click.argument("population", type=click.Path(path_type=Path))
+@click.option("--bases", "bases_dir", type=click.Path(path_type=Path), default=Path("models/texture"), show_default=True,
+              help="Regional pyramid bases (hifihead model build-texture-bases): regions, resolutions and the fit.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Networks folder to write, e.g. models/refine.")
+@click.option("--budget-s", type=float, default=600.0, show_default=True, help="Wall-clock training budget (seconds).")
+@click.option("--steps", type=int, default=None, help="Stop after this many steps (a reproducible length; the budget still caps).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of augmentation, patches and weights.")
+@click.option("--patch", type=int, default=96, show_default=True, help="Training patch size (texels, multiple of 32).")
+@click.option("--batch", type=int, default=6, show_default=True, help="Patches per step.")
+@click.option("--threads", type=int, default=2, show_default=True, help="Torch CPU threads.")
+@click.option("--quiet", is_flag=True, help="No per-step loss lines.")
+def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, steps: int | None, seed: int,
+                 patch: int, batch: int, threads: int, quiet: bool) -> None:
+    """Train refine-maps' albedo and normal networks on POPULATION into OUT.
+
+    POPULATION: a head dataset (hifihead synth heads) with albedo.exr and normal.exr at least
+    at the bases' high resolution; best a population the bases were NOT built from, so that
+    the regional fit of its heads is as imperfect as on a new capture. Each training head is
+    augmented (regions of other heads swapped in, Reinhard colour transfer), fitted with
+    regional-fit's regional fit, and cut into face patches (see docs/refine.md).
+
+    OUT gets refine.json (schema data_schema/refine-networks.v1.schema.json: networks, file
+    checksums, training record and loss history), albedo_net.pt, normal_net.pt,
+    face_mask.png and loss_curve.png.
+    """
+    from ..refine import curve, package, train, training_data
+    from ..texture import bases as texture_bases
+
+    if patch < 32 or patch % 32:
+        raise click.BadParameter("must be a positive multiple of 32", param_hint="--patch")
+    if budget_s <= 0 or batch < 1:
+        raise click.BadParameter("budget and batch must be positive", param_hint="--budget-s/--batch")
+    bases = texture_bases.load(bases_dir)
+    data = training_data.from_bases(population, bases)
+    settings = train.TrainSettings(budget_s=budget_s, max_steps=steps, seed=seed, patch=patch, batch=batch,
+                                   threads=threads)
+    report = (lambda row: None) if quiet else (
+        lambda row: click.echo(f"step {row['step']} {row['seconds']:.0f}s heads {row['heads']} "
+                               f"albedo L1 {row['albedo_l1']:.4f} normal L1 {row['normal_l1']:.4f}", err=True))
+    result = train.train(data.store, data.regions, data.face, data.degrade, settings, report)
+    manifest = {
+        "source": {"population": str(population), "n_heads": len(data.store), "bases": str(bases_dir),
+                   "bases_source": bases.manifest.get("source"), "regions": data.region_names},
+        "training": {"settings": settings.to_dict(), "steps": result.steps, "heads_seen": result.heads_seen,
+                     "seconds": round(result.seconds, 1), "data_seconds": round(result.data_seconds, 1),
+                     "history": result.history},
+    }
+    png = curve.loss_curve_png(result.history) if result.history else None
+    path = package.save(out, result.albedo, result.normal, data.face, manifest, png)
+    click.echo(f"wrote {path}: {result.steps} steps on {result.heads_seen} augmented heads in {result.seconds:.0f} s")

@@ -1,0 +1,97 @@
+"""Tiled inference of the refinement networks on a hi-resolution map.
+
+The map is cut into overlapping tiles (only those touching the face); each tile's residual
+is weighted by a window that ramps linearly to ~0 across the overlap at inner tile edges, and
+the weighted sum is divided by the summed weights, so neighbouring tiles cross-fade and no
+seam remains. Outside the face the fitted maps pass through unchanged (the networks were
+trained on the face only); a few-texel feather joins the two.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import torch
+
+from ..color import srgb_decode, srgb_encode
+from .networks import Generator
+from .package import Networks
+
+
+@dataclass(frozen=True)
+class TileSettings:
+    tile: int = 512
+    overlap: int = 64
+    threads: int = 2
+    feather_px: float = 4.0
+
+
+def tile_starts(length: int, tile: int, overlap: int) -> list[int]:
+    """Starts of tiles of size ``tile`` covering [0, length) with at least ``overlap`` shared."""
+    if length <= tile:
+        return [0]
+    n = int(np.ceil((length - overlap) / (tile - overlap)))
+    return sorted({int(round(x)) for x in np.linspace(0, length - tile, n)})
+
+
+def _ramp(tile: int, overlap: int, first: bool, last: bool) -> np.ndarray:
+    """1-D weights of one tile axis: ramps over ``overlap`` texels at inner edges, 1 at image edges."""
+    x = np.arange(tile, dtype=np.float32)
+    up = np.clip((x + 0.5) / overlap, 1e-3, 1) if not first else np.ones(tile, np.float32)
+    down = np.clip((tile - x - 0.5) / overlap, 1e-3, 1) if not last else np.ones(tile, np.float32)
+    return up * down
+
+
+def tiled_residual(net: Generator, x: np.ndarray, face: np.ndarray, s: TileSettings) -> tuple[np.ndarray, int]:
+    """Blended residual (H, W, C_out) of ``net`` on x (H, W, C_in), over tiles touching ``face``;
+    returns it and the number of tiles run."""
+    h, w = face.shape
+    tile = min(s.tile, h, w)
+    tile -= tile % net.multiple
+    out = np.zeros((h, w, net.spec.out_channels), np.float32)
+    weight = np.zeros((h, w, 1), np.float32)
+    rows, cols = tile_starts(h, tile, s.overlap), tile_starts(w, tile, s.overlap)
+    n = 0
+    with torch.inference_mode():
+        for i, r in enumerate(rows):
+            for j, c in enumerate(cols):
+                if not face[r:r + tile, c:c + tile].any():
+                    continue
+                t = torch.from_numpy(np.ascontiguousarray(x[r:r + tile, c:c + tile].transpose(2, 0, 1)))[None]
+                res = net.residual(t)[0].numpy().transpose(1, 2, 0)
+                win = np.outer(_ramp(tile, s.overlap, i == 0, i == len(rows) - 1),
+                               _ramp(tile, s.overlap, j == 0, j == len(cols) - 1))[..., None]
+                out[r:r + tile, c:c + tile] += res * win
+                weight[r:r + tile, c:c + tile] += win
+                n += 1
+    return out / np.maximum(weight, 1e-6), n
+
+
+def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
+           settings: TileSettings = TileSettings()) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Refined (albedo linear (R, R, 3), unit normal (R, R, 3)) float32 and timings/tile counts.
+
+    albedo: fitted linear RGB (R, R, 3); normal: fitted unit tangent-space normals (R, R, 3);
+    R must be the networks' resolution (checked by the caller).
+    """
+    torch.set_num_threads(settings.threads)
+    t0 = time.perf_counter()
+    blend = cv2.GaussianBlur(cv2.dilate(nets.face.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32),
+                             (0, 0), settings.feather_px)[..., None]
+    active = blend[..., 0] > 1e-3
+    fit_a = srgb_encode(albedo).astype(np.float32)
+    res_a, n_a = tiled_residual(nets.albedo, fit_a, active, settings)
+    ref_a = np.clip(fit_a + blend * res_a, 0, 1)
+    t1 = time.perf_counter()
+    fit_n = np.asarray(normal, np.float32)
+    res_n, n_n = tiled_residual(nets.normal, np.concatenate([ref_a, fit_n], -1), active, settings)
+    ref_n = fit_n + blend * res_n
+    ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
+    t2 = time.perf_counter()
+    stats = {"tiles": {"albedo": n_a, "normal": n_n, "size": min(settings.tile, albedo.shape[0]),
+                       "overlap": settings.overlap},
+             "seconds": {"albedo": round(t1 - t0, 3), "normal": round(t2 - t1, 3)}}
+    return srgb_decode(ref_a).astype(np.float32), ref_n.astype(np.float32), stats

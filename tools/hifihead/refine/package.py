@@ -1,0 +1,97 @@
+"""The networks folder (models/refine) written by ``hifihead model train-refine``.
+
+Layout (manifest schema ``data_schema/refine-networks.v1.schema.json``)::
+
+    models/refine/
+      refine.json      manifest: resolution, network specs, file checksums, training record
+      albedo_net.pt    state dict of the albedo generator (torch.save)
+      normal_net.pt    state dict of the normal generator
+      face_mask.png    (R, R) uint8 face region of the UV tile the networks refine (255 = face)
+      loss_curve.png   the training losses
+
+Discriminators are training-only and not stored. Loading checks the manifest, the files'
+SHA-256 and that each state dict fits its network, so a corrupt or foreign file is an
+``InputError``, not a traceback.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .. import artefacts
+from ..errors import InputError
+from .networks import Generator, GeneratorSpec
+
+FORMAT = "hifihead.refine-networks/1"
+FILES = {"albedo": "albedo_net.pt", "normal": "normal_net.pt", "face_mask": "face_mask.png",
+         "loss_curve": "loss_curve.png"}
+
+
+@dataclass
+class Networks:
+    albedo: Generator
+    normal: Generator
+    face: np.ndarray              # (R, R) bool
+    manifest: dict[str, Any]
+
+    @property
+    def resolution(self) -> int:
+        return int(self.manifest["resolution"])
+
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def save(out: Path, albedo: Generator, normal: Generator, face: np.ndarray, manifest: dict[str, Any],
+         loss_curve_png: np.ndarray | None) -> Path:
+    """Write the networks folder atomically; ``manifest`` gets networks, files and checksums."""
+    with artefacts.atomic_dir(out) as tmp:
+        torch.save(albedo.state_dict(), tmp / FILES["albedo"])
+        torch.save(normal.state_dict(), tmp / FILES["normal"])
+        artefacts.write_image(tmp / FILES["face_mask"], np.where(face, 255, 0).astype(np.uint8))
+        files = {k: v for k, v in FILES.items() if k != "loss_curve" or loss_curve_png is not None}
+        if loss_curve_png is not None:
+            artefacts.write_image(tmp / FILES["loss_curve"], loss_curve_png)
+        doc = {**manifest, "resolution": int(face.shape[0]), "files": files,
+               "networks": {"albedo": albedo.spec.to_dict(), "normal": normal.spec.to_dict()},
+               "sha256": {k: sha256(tmp / FILES[k]) for k in ("albedo", "normal")}}
+        artefacts.write_json(tmp / "refine.json", doc, FORMAT)
+    return out / "refine.json"
+
+
+def _generator(folder: Path, doc: dict, key: str) -> Generator:
+    path = folder / FILES[key]
+    if not path.is_file():
+        raise InputError(path, "network file missing")
+    if sha256(path) != doc["sha256"][key]:
+        raise InputError(path, "network file does not match its checksum in refine.json (corrupt or replaced)")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        net = Generator(GeneratorSpec(**doc["networks"][key]))
+        net.load_state_dict(state)
+    except Exception as e:       # torch raises many types for a bad pickle or mismatched weights
+        raise InputError(path, f"not a {key} network of this refine-networks format ({type(e).__name__})") from None
+    return net.eval()
+
+
+def load(folder: str | Path) -> Networks:
+    """Read a networks folder; any missing, corrupt or foreign part is an InputError."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(folder, "networks folder not found (build it with 'hifihead model train-refine')")
+    doc = artefacts.read_json(folder / "refine.json", FORMAT)
+    mask = artefacts.read_image(folder / FILES["face_mask"])
+    if mask.ndim != 2 or mask.shape != (doc["resolution"], doc["resolution"]):
+        raise InputError(folder / FILES["face_mask"], f"expected a {doc['resolution']} px greyscale mask, got {mask.shape}")
+    return Networks(_generator(folder, doc, "albedo"), _generator(folder, doc, "normal"), mask > 127, doc)
