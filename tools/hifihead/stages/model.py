@@ -78,3 +78,45 @@ def build_albedo(dataset: Path, out: Path, resolution: int, components: int | No
     path = albedo.save(out, mean, basis, var, source, half=not full)
     click.echo(f"wrote {path}: {len(basis)} components at {resolution} px "
                f"({100 * float(var[:min(10, len(var))].sum() / max(var.sum(), 1e-30)):.1f}% variance in the first 10)")
+
+
+@model.command("build-texture-bases")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Texture-bases package folder to write, e.g. models/texture.")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package whose UVs and landmarks define the regions.")
+@click.option("--lo", type=int, default=512, show_default=True, help="Fitting resolution (the de-lit unwrap's).")
+@click.option("--hi", type=int, default=2048, show_default=True, help="Output resolution (a multiple of --lo).")
+@click.option("--components", type=int, default=None,
+              help="Modes kept per region [default: heads - 1]; fewer make the package smaller and faster.")
+def build_texture_bases(dataset: Path, out: Path, model_dir: Path, lo: int, hi: int, components: int | None) -> None:
+    """Build the regional pyramid bases from the head dataset DATASET into OUT.
+
+    DATASET: a head-dataset folder (dataset.json, subjects/NNNN/albedo.exr and normal.exr of
+    UV tile 0), e.g. 'hifihead synth heads'. The face tile is split into 8 regions by kind
+    of detail (brows, eyes, nose, lips, cheeks, forehead, beard, rest); per region one PCA of
+    the heads' (albedo LO, albedo HI, normal HI) texels, streamed (memory: one chunk of all
+    heads, not the dataset).
+
+    OUT gets texture-bases.json (schema data_schema/texture-bases.v1.schema.json),
+    regions.npz and regions.png (the region labels), mean.npy, basis_<region>.npy (float16,
+    one std per mode) and tv.npz (the fit's precomputed total-variation matrix).
+    """
+    from ..model import package
+    from ..progress import progress
+    from ..texture import bases
+
+    if lo < 8:
+        raise click.BadParameter("must be at least 8", param_hint="--lo")
+    if hi < lo or hi % lo:
+        raise click.BadParameter(f"must be a multiple of --lo ({lo})", param_hint="--hi")
+    if components is not None and components < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--components")
+    m = package.load(model_dir)
+    path = bases.build_from_dataset(m, dataset, out, lo, hi, components,
+                                    iterate=lambda ids: progress(ids, "heads", len(ids)))
+    doc = bases.load(out).manifest
+    size = sum(f.stat().st_size for f in Path(out).iterdir())
+    click.echo(f"wrote {path}: 8 regions, {sum(r['n_components'] for r in doc['regions'])} modes, "
+               f"{lo}/{hi} px, {size / 2**20:.1f} MiB")

@@ -1,0 +1,1 @@
+"""Reflectance synthesis: regional pyramid bases, de-lit texture extraction, regional fitting."""

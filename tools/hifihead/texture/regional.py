@@ -1,0 +1,136 @@
+"""Regional fitting: coefficients of the regional pyramid bases from a low-resolution albedo.
+
+Loss (the paper's, with a quadratic total variation so the minimum is one linear solve):
+
+    L(c) = sum_texels w |I(c) - I_init|^2 + w_tv sum_neighbours |I(c)_p - I(c)_q|^2 + ridge |c|^2
+
+with I(c) the low-resolution albedo of all regions' modes (c in standard deviations, so
+ridge = 1e-3 is the MAP estimate for a per-texel colour noise of ~0.03 linear). The data and
+ridge terms are block-diagonal over regions; the TV term couples neighbouring regions at their
+borders (and its interior part smooths where w = 0). Its normal matrix depends on the bases
+only and is precomputed with them (``tv_normal_matrix``), so a fit costs one
+(sum K_k)-square solve plus the weighted Gram matrices of the regions' low modes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .regions import OUTSIDE
+
+W_TV = 1e-4
+RIDGE = 1e-3
+
+
+def neighbour_pairs(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat texel index pairs (P,), (P,) of horizontal and vertical neighbours both on the charts."""
+    idx = np.arange(labels.size).reshape(labels.shape)
+    ok = labels != OUTSIDE
+    h = ok[:, :-1] & ok[:, 1:]
+    v = ok[:-1, :] & ok[1:, :]
+    return (np.concatenate([idx[:, :-1][h], idx[:-1, :][v]]), np.concatenate([idx[:, 1:][h], idx[1:, :][v]]))
+
+
+def _difference_blocks(bases) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Per region k: the pairs touching it (rows_k,) and the modes' differences over them
+    (len(rows_k) * 3, K_k) float32; plus the mean map's differences (P, 3)."""
+    p, q = neighbour_pairs(bases.labels_lo)
+    flat = bases.labels_lo.ravel()
+    local = np.full(flat.size, -1, np.int64)
+    mean_map = np.zeros((flat.size, 3), np.float32)
+    for k, il in enumerate(bases.index_lo):
+        local[il] = np.arange(len(il))
+        mean_map[il] = bases.lo_part(k)[0]
+    rows, blocks = [], []
+    for k in range(len(bases.regions)):
+        _, modes = bases.lo_part(k)                                # (n_k, 3, K)
+        in_p, in_q = flat[p] == k, flat[q] == k
+        r = np.flatnonzero(in_p | in_q)
+        e = np.zeros((len(r), 3, modes.shape[2]), np.float32)
+        sel = in_p[r]
+        e[sel] += modes[local[p[r[sel]]]]
+        sel = in_q[r]
+        e[sel] -= modes[local[q[r[sel]]]]
+        rows.append(r)
+        blocks.append(e.reshape(len(r) * 3, -1))
+    return rows, blocks, mean_map[p] - mean_map[q]
+
+
+def tv_normal_matrix(bases) -> tuple[np.ndarray, np.ndarray]:
+    """The TV term's normal matrix T (K, K) float64 over all regions' modes (in order) and
+    T's linear term t (K,) from the mean: TV(c) = c^T T c + 2 t^T c + const."""
+    rows, blocks, dmean = _difference_blocks(bases)
+    offsets = np.concatenate([[0], np.cumsum([b.shape[1] for b in blocks])])
+    T = np.zeros((offsets[-1], offsets[-1]), np.float64)
+    t = np.zeros(offsets[-1], np.float64)
+    for k in range(len(blocks)):
+        ek = blocks[k].reshape(len(rows[k]), 3, -1)
+        t[offsets[k]:offsets[k + 1]] = np.einsum("pck,pc->k", ek, dmean[rows[k]], optimize=True)
+        for j in range(k, len(blocks)):
+            common, ik, ij = np.intersect1d(rows[k], rows[j], assume_unique=True, return_indices=True)
+            if not len(common):
+                continue
+            a = ek[ik].reshape(len(common) * 3, -1)
+            b = blocks[j].reshape(len(rows[j]), 3, -1)[ij].reshape(len(common) * 3, -1)
+            T[offsets[k]:offsets[k + 1], offsets[j]:offsets[j + 1]] = a.T.astype(np.float64) @ b
+            T[offsets[j]:offsets[j + 1], offsets[k]:offsets[k + 1]] = T[offsets[k]:offsets[k + 1], offsets[j]:offsets[j + 1]].T
+    return T, t
+
+
+def fit_coefficients(bases, albedo_lo: np.ndarray, weight: np.ndarray, w_tv: float = W_TV,
+                     ridge: float = RIDGE) -> dict[str, np.ndarray]:
+    """Regional coefficients {region: (K_k,) float32} fitted to a low-resolution albedo.
+
+    albedo_lo: (lo, lo, 3) float32 linear RGB; weight: (lo, lo) float32 >= 0 per texel
+    confidence (0 = unknown: those texels are filled by the bases, the TV and the prior).
+    """
+    a = np.asarray(albedo_lo, np.float32).reshape(-1, 3)
+    w = np.asarray(weight, np.float32).ravel()
+    if a.shape[0] != bases.lo * bases.lo or w.shape[0] != a.shape[0]:
+        raise ValueError(f"albedo {np.shape(albedo_lo)} / weight {np.shape(weight)} do not match the bases' {bases.lo}")
+    sizes = bases.n_components
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    lhs = w_tv * bases.tv_matrix + ridge * np.eye(offsets[-1])
+    rhs = -w_tv * bases.tv_mean
+    for k, il in enumerate(bases.index_lo):
+        mean, modes = bases.lo_part(k)
+        wk = w[il]
+        use = wk > 0
+        if not use.any():
+            continue
+        B = modes[use].reshape(-1, sizes[k])                             # (3 n, K)
+        wb = np.repeat(wk[use], 3)[:, None] * B
+        s = slice(offsets[k], offsets[k + 1])
+        lhs[s, s] += (wb.T @ B).astype(np.float64)
+        rhs[s] += (wb.T @ (a[il][use] - mean[use]).ravel()).astype(np.float64)
+    c = np.linalg.solve(lhs, rhs)
+    return {name: c[offsets[k]:offsets[k + 1]].astype(np.float32) for k, name in enumerate(bases.regions)}
+
+
+def synthesize(bases, coeffs: dict[str, np.ndarray], rows_per_chunk: int = 1 << 19) -> tuple[np.ndarray, np.ndarray]:
+    """High-resolution maps of regional coefficients: albedo (hi, hi, 3) float32 linear RGB
+    and unit tangent-space normals (hi, hi, 3) float32; texels off the charts hold their
+    nearest chart texel (as the population's maps)."""
+    from ..render.uv import nearest_inside_approx
+
+    h = bases.hi
+    albedo = np.zeros((h * h, 3), np.float32)
+    normal = np.zeros((h * h, 3), np.float32)
+    for k, name in enumerate(bases.regions):
+        n_lo, ih = len(bases.index_lo[k]), bases.index_hi[k]
+        c = np.asarray(coeffs[name], np.float32)
+        if c.shape != (bases.basis[k].shape[1],):
+            raise ValueError(f"region {name}: {c.shape} coefficients for {bases.basis[k].shape[1]} modes")
+        start = 3 * n_lo
+        x = bases.mean[k][start:].copy()
+        for a in range(0, len(x), rows_per_chunk):     # float16 modes -> float32 one chunk at a time
+            b = min(a + rows_per_chunk, len(x))
+            x[a:b] += np.asarray(bases.basis[k][start + a:start + b], np.float32) @ c
+        albedo[ih] = x[:3 * len(ih)].reshape(-1, 3)
+        normal[ih] = x[3 * len(ih):].reshape(-1, 3)
+    inside = (bases.labels_hi != OUTSIDE)
+    rows, cols = nearest_inside_approx(inside)
+    albedo = albedo.reshape(h, h, 3)[rows, cols]
+    normal = normal.reshape(h, h, 3)[rows, cols]
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
+    return albedo, normal
