@@ -1,0 +1,101 @@
+"""hifihead refine-maps: outputs per the contract, and one error line for bad input."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from hifihead import artefacts
+from hifihead.cli import cli
+from hifihead.refine import package
+from hifihead.refine.networks import Generator, GeneratorSpec
+
+R = 64
+
+
+def _nets(folder, resolution=R, seed=0):
+    torch.manual_seed(seed)
+    a, n = Generator(GeneratorSpec(3, 3, 8, 1, 8)), Generator(GeneratorSpec(6, 3, 8, 1, 8))
+    for g in (a, n):                        # a non-trivial residual (the head starts at zero)
+        torch.nn.init.normal_(g.head.weight, std=0.01)
+    yy, xx = np.mgrid[:resolution, :resolution]
+    face = (yy - resolution / 2) ** 2 + (xx - resolution / 2) ** 2 < (0.4 * resolution) ** 2
+    manifest = {"source": {"population": "p", "n_heads": 2},
+                "training": {"settings": {}, "steps": 0, "seconds": 0.0, "history": []}}
+    package.save(folder, a, n, face, manifest, None)
+    return face
+
+
+def _regional(folder, resolution=R):
+    rng = np.random.default_rng(0)
+    folder.mkdir()
+    albedo = rng.uniform(0.1, 0.6, (resolution, resolution, 3)).astype(np.float32)
+    normal = np.dstack([rng.normal(0, 0.1, (resolution, resolution, 2)), np.ones((resolution, resolution))])
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+    artefacts.write_exr(folder / "albedo_2048.exr", albedo)
+    artefacts.write_exr(folder / "normal_2048.exr", normal.astype(np.float32))
+    (folder / "regional-fit.json").write_text(json.dumps({"format": "hifihead.regional-fit/1",
+                                                          "resolution": {"lo": resolution // 4, "hi": resolution}}))
+    return albedo, normal
+
+
+@pytest.fixture()
+def setup(tmp_path):
+    face = _nets(tmp_path / "nets")
+    albedo, normal = _regional(tmp_path / "regional")
+    return tmp_path, face, albedo, normal
+
+
+def _run(args):
+    from click.testing import CliRunner
+    return CliRunner().invoke(cli, args)
+
+
+def test_refine_maps_writes_contract_outputs(setup):
+    tmp, face, albedo, normal = setup
+    out = tmp / "out"
+    r = _run(["refine-maps", str(tmp / "regional"), "--out", str(out), "--networks", str(tmp / "nets"),
+              "--tile", "32", "--overlap", "8", "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    doc = artefacts.read_json(out / "refine-maps.json", "hifihead.refine-maps/1")
+    assert doc["resolution"] == R and doc["tiles"]["albedo"] >= 4
+    a, n = artefacts.read_exr(out / "albedo.exr"), artefacts.read_exr(out / "normal.exr")
+    assert a.shape == n.shape == (R, R, 3)
+    assert np.allclose(np.linalg.norm(n, axis=-1), 1, atol=2e-3)
+    # the face changed, the far corner passed through
+    assert np.abs(a - albedo)[face].mean() > 1e-4
+    assert np.allclose(a[:3, :3], albedo[:3, :3], atol=2e-3)
+    assert artefacts.read_image(out / "albedo.png").shape == (R, R, 3)
+    assert artefacts.read_image(out / "normal.png").shape == (R, R, 3)
+
+
+def _fails(args, out, match):
+    r = _run(args)
+    assert r.exit_code == 2, r.output
+    lines = [x for x in r.output.splitlines() if x.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:") and match in lines[0], r.output
+    assert not out.exists()
+
+
+def test_bad_inputs_give_one_error_line(setup):
+    tmp, *_ = setup
+    out = tmp / "out"
+    base = ["--out", str(out), "--networks", str(tmp / "nets")]
+    _fails(["refine-maps", str(tmp / "nowhere"), *base], out, "regional-fit folder not found")
+    _nets(tmp / "nets128", resolution=128)
+    _fails(["refine-maps", str(tmp / "regional"), "--out", str(out), "--networks", str(tmp / "nets128")], out,
+           "trained at 128 px")
+    _fails(["refine-maps", str(tmp / "regional"), "--out", str(out), "--networks", str(tmp / "no-nets")], out,
+           "networks folder not found")
+    # a foreign (but readable) state dict with a matching checksum
+    torch.save({"weight": torch.zeros(3)}, tmp / "nets" / "normal_net.pt")
+    doc = json.loads((tmp / "nets" / "refine.json").read_text())
+    doc["sha256"]["normal"] = package.sha256(tmp / "nets" / "normal_net.pt")
+    (tmp / "nets" / "refine.json").write_text(json.dumps(doc))
+    _fails(["refine-maps", str(tmp / "regional"), *base], out, "not a normal network")
+    # a truncated file
+    (tmp / "nets" / "albedo_net.pt").write_bytes((tmp / "nets" / "albedo_net.pt").read_bytes()[:100])
+    _fails(["refine-maps", str(tmp / "regional"), *base], out, "checksum")
