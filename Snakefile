@@ -19,6 +19,7 @@ include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
 include: "rules/optimize.smk"
 include: "rules/build_3dmm.smk"
+include: "rules/refine.smk"
 
 
 rule all:
@@ -29,3 +30,4 @@ rule all:
         expand(rules.select_frames.output.views, capture=list(config["captures"])),
         expand(rules.fit_init.output.fit, capture=list(config["captures"])),
         expand(rules.optimize.output.fit, capture=list(config["captures"])),
+        expand(rules.refine_maps.output.maps, capture=list(config["captures"])),

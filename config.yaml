@@ -64,6 +64,21 @@ build_3dmm:
   n_generated: 100000
   out: models/augmented
 
+# refine-maps (docs/refine.md): the detail networks on the regional fit's maps. They train
+# ('snakemake models/refine', cached) on a population of their own, seed apart from the
+# bases' population and the evaluation heads', at resolution >= the bases' hi resolution.
+refine_maps:
+  population: data/refine-population
+  n_heads: 24
+  shard_size: 12
+  seed: 3
+  resolution: 1024    # maps of the population (the demo's bases are 256 / 1024)
+  networks: models/refine
+  budget_s: 600       # wall-clock training budget (the demo's short training)
+  steps: null         # or a step count: a reproducible length (the budget still caps)
+  tile: 544           # inference tiles (texels) and their overlap
+  overlap: 32
+
 # Captures to process: name -> input files and how to read them.
 captures:
   demo:

@@ -98,7 +98,7 @@ def test_patches_are_centred_in_the_face():
 
 def small_settings(**kw) -> train.TrainSettings:
     return train.TrainSettings(**{"budget_s": 300, "max_steps": 30, "patch": 32, "batch": 4, "bank": 64, "threads": 1,
-                                  "patches_per_head": 16, "refresh_every": 10, "lr": 2e-3, "log_every": 10,
+                                  "patches_per_head": 16, "refresh_every": 10, "data_share": 1.0, "lr": 2e-3, "log_every": 10,
                                   "albedo_net": SMALL_A, "normal_net": SMALL_N, "discriminator_width": 8,
                                   "discriminator_layers": 2, **kw})
 

@@ -23,8 +23,8 @@ from .package import Networks
 
 @dataclass(frozen=True)
 class TileSettings:
-    tile: int = 512
-    overlap: int = 64
+    tile: int = 544           # 4 x 4 tiles cover 2048 with 32 texels shared (13 % extra work)
+    overlap: int = 32
     threads: int = 2
     feather_px: float = 4.0
 

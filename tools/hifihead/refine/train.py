@@ -7,8 +7,10 @@ face mask. The normal net sees the albedo net's (detached) output, as at inferen
 
 Data: augmented heads (``augment.augmented_head``) degraded by the regional fit
 (``degrade``) are cut into face patches (``patches.PatchBank``); a new head replaces the
-oldest patches every ``refresh_every`` steps. Deterministic for a given number of steps
-(seeded numpy and torch, one thread count); a wall-clock budget stops earlier.
+oldest patches every ``refresh_every`` steps, as long as making heads (the regional fit of
+each costs seconds) stays under ``data_share`` of the time. Deterministic for a given number
+of steps with ``data_share`` 1 (seeded numpy and torch, one thread count); otherwise the
+heads' timing, and a wall-clock budget, make runs differ.
 """
 
 from __future__ import annotations
@@ -42,9 +44,10 @@ class TrainSettings:
     w_cos: float = 1e-3
     bank: int = 384                   # patches held
     patches_per_head: int = 48
-    refresh_every: int = 6            # steps between new augmented heads
+    refresh_every: int = 6            # steps between new augmented heads ...
+    data_share: float = 0.35          # ... while making heads has taken less than this share of the time
     seed: int = 0
-    threads: int = 2
+    threads: int = 1                  # 2 threads on a loaded 2-core machine run ~10x slower (spinning)
     log_every: int = 10
     albedo_net: GeneratorSpec = ALBEDO_SPEC
     normal_net: GeneratorSpec = NORMAL_SPEC
@@ -149,7 +152,7 @@ def train(store: MapStore, regions: np.ndarray, face: np.ndarray, degrade: Degra
     while bank.filled < min(s.bank, 2 * s.patches_per_head):
         add_head()
     while time.perf_counter() - t0 < s.budget_s and (s.max_steps is None or step < s.max_steps):
-        if step and step % s.refresh_every == 0:
+        if step and step % s.refresh_every == 0 and data_s < s.data_share * (time.perf_counter() - t0):
             add_head()
         b = torch.from_numpy(bank.batch(s.batch, rng))
         mask = b[:, P.MASK]

@@ -131,7 +131,8 @@ def build_texture_bases(dataset: Path, out: Path, model_dir: Path, lo: int, hi: 
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of augmentation, patches and weights.")
 @click.option("--patch", type=int, default=96, show_default=True, help="Training patch size (texels, multiple of 32).")
 @click.option("--batch", type=int, default=6, show_default=True, help="Patches per step.")
-@click.option("--threads", type=int, default=2, show_default=True, help="Torch CPU threads.")
+@click.option("--threads", type=int, default=1, show_default=True,
+              help="Torch CPU threads (1: on a shared 2-core machine a second thread mostly waits).")
 @click.option("--quiet", is_flag=True, help="No per-step loss lines.")
 def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, steps: int | None, seed: int,
                  patch: int, batch: int, threads: int, quiet: bool) -> None:

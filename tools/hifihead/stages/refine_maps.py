@@ -14,8 +14,8 @@ import numpy as np
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder to write, e.g. results/demo/refine-maps.")
 @click.option("--networks", "networks_dir", type=click.Path(path_type=Path), default=Path("models/refine"),
               show_default=True, help="Networks folder from 'hifihead model train-refine'.")
-@click.option("--tile", type=int, default=512, show_default=True, help="Inference tile size (texels).")
-@click.option("--overlap", type=int, default=64, show_default=True, help="Texels shared by neighbouring tiles.")
+@click.option("--tile", type=int, default=544, show_default=True, help="Inference tile size (texels).")
+@click.option("--overlap", type=int, default=32, show_default=True, help="Texels shared by neighbouring tiles.")
 @click.option("--threads", type=int, default=2, show_default=True, help="Torch CPU threads.")
 def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overlap: int, threads: int) -> None:
     """Refine the regional fit's maps in REGIONAL (a regional-fit folder) into OUT.
