@@ -88,8 +88,9 @@ def build_albedo(dataset: Path, out: Path, resolution: int, components: int | No
               help="Model package whose UVs and landmarks define the regions.")
 @click.option("--lo", type=int, default=512, show_default=True, help="Fitting resolution (the de-lit unwrap's).")
 @click.option("--hi", type=int, default=2048, show_default=True, help="Output resolution (a multiple of --lo).")
-@click.option("--components", type=int, default=None,
-              help="Modes kept per region [default: heads - 1]; fewer make the package smaller and faster.")
+@click.option("--components", type=int, default=32, show_default=True,
+              help="Modes kept per region (at most heads - 1): size and synthesis time grow with it "
+                   "(40 heads at 2048: ~6 MiB per region-mode, synthesis ~1.5 s CPU for 39).")
 def build_texture_bases(dataset: Path, out: Path, model_dir: Path, lo: int, hi: int, components: int | None) -> None:
     """Build the regional pyramid bases from the head dataset DATASET into OUT.
 

@@ -67,6 +67,7 @@ class RegionalBases:
     tv_mean: np.ndarray
     manifest: dict[str, Any] = field(default_factory=dict)
     _lo: dict[int, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict, repr=False)
+    _fill: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     @property
     def n_components(self) -> list[int]:
@@ -80,6 +81,15 @@ class RegionalBases:
             self._lo[k] = (self.mean[k][:3 * n].reshape(n, 3),
                            np.asarray(self.basis[k][:3 * n], np.float32).reshape(n, 3, -1))
         return self._lo[k]
+
+    def hi_fill(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) (hi, hi) of each texel's nearest chart texel, to pad synthesized maps
+        (computed once)."""
+        if self._fill is None:
+            from ..render.uv import nearest_inside_approx
+
+            self._fill = nearest_inside_approx(self.labels_hi != reg.OUTSIDE)
+        return self._fill
 
 
 def sample_layout(labels_lo: np.ndarray, labels_hi: np.ndarray, n_regions: int) -> tuple[list[np.ndarray], list[np.ndarray]]:

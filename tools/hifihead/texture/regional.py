@@ -14,6 +14,8 @@ only and is precomputed with them (``tv_normal_matrix``), so a fit costs one
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 
 from .regions import OUTSIDE
@@ -88,21 +90,28 @@ def fit_coefficients(bases, albedo_lo: np.ndarray, weight: np.ndarray, w_tv: flo
     w = np.asarray(weight, np.float32).ravel()
     if a.shape[0] != bases.lo * bases.lo or w.shape[0] != a.shape[0]:
         raise ValueError(f"albedo {np.shape(albedo_lo)} / weight {np.shape(weight)} do not match the bases' {bases.lo}")
+    from ..fitting.init_pipeline import _one_blas_thread
+
+    with _one_blas_thread():            # tall-skinny GEMMs: OpenBLAS threads only spin (measured 15x slower)
+        return _fit(bases, a, w, w_tv, ridge)
+
+
+def _fit(bases, a: np.ndarray, w: np.ndarray, w_tv: float, ridge: float) -> dict[str, np.ndarray]:
     sizes = bases.n_components
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     lhs = w_tv * bases.tv_matrix + ridge * np.eye(offsets[-1])
     rhs = -w_tv * bases.tv_mean
     for k, il in enumerate(bases.index_lo):
-        mean, modes = bases.lo_part(k)
+        mean, modes = bases.lo_part(k)                                   # (n, 3, K)
         wk = w[il]
-        use = wk > 0
-        if not use.any():
+        if not (wk > 0).any():
             continue
-        B = modes[use].reshape(-1, sizes[k])                             # (3 n, K)
-        wb = np.repeat(wk[use], 3)[:, None] * B
+        # texels with w = 0 add nothing: no selection copy, one weighted copy and one GEMM
+        B = modes.reshape(-1, sizes[k])
+        wb = (modes * wk[:, None, None]).reshape(-1, sizes[k])
         s = slice(offsets[k], offsets[k + 1])
         lhs[s, s] += (wb.T @ B).astype(np.float64)
-        rhs[s] += (wb.T @ (a[il][use] - mean[use]).ravel()).astype(np.float64)
+        rhs[s] += (wb.T @ (a[il] - mean).ravel()).astype(np.float64)
     c = np.linalg.solve(lhs, rhs)
     return {name: c[offsets[k]:offsets[k + 1]].astype(np.float32) for k, name in enumerate(bases.regions)}
 
@@ -111,7 +120,7 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], rows_per_chunk: int = 1 << 
     """High-resolution maps of regional coefficients: albedo (hi, hi, 3) float32 linear RGB
     and unit tangent-space normals (hi, hi, 3) float32; texels off the charts hold their
     nearest chart texel (as the population's maps)."""
-    from ..render.uv import nearest_inside_approx
+    import torch
 
     h = bases.hi
     albedo = np.zeros((h * h, 3), np.float32)
@@ -123,13 +132,18 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], rows_per_chunk: int = 1 << 
             raise ValueError(f"region {name}: {c.shape} coefficients for {bases.basis[k].shape[1]} modes")
         start = 3 * n_lo
         x = bases.mean[k][start:].copy()
-        for a in range(0, len(x), rows_per_chunk):     # float16 modes -> float32 one chunk at a time
+        # the float16 modes straight into torch's half GEMV (float32 accumulation): casting
+        # them to float32 first costs 4x the time of the product
+        ch = torch.from_numpy(c).half()
+        for a in range(0, len(x), rows_per_chunk):
             b = min(a + rows_per_chunk, len(x))
-            x[a:b] += np.asarray(bases.basis[k][start + a:start + b], np.float32) @ c
+            with warnings.catch_warnings():             # read-only memmap: torch only reads it
+                warnings.simplefilter("ignore", UserWarning)
+                m = torch.from_numpy(np.asarray(bases.basis[k][start + a:start + b]))
+            x[a:b] += (m @ ch).float().numpy()
         albedo[ih] = x[:3 * len(ih)].reshape(-1, 3)
         normal[ih] = x[3 * len(ih):].reshape(-1, 3)
-    inside = (bases.labels_hi != OUTSIDE)
-    rows, cols = nearest_inside_approx(inside)
+    rows, cols = bases.hi_fill()
     albedo = albedo.reshape(h, h, 3)[rows, cols]
     normal = normal.reshape(h, h, 3)[rows, cols]
     normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
