@@ -4,11 +4,12 @@ Target: <= 10 s for a 2048 map on 2 cores (torch threads 2). The networks are th
 networks folder (``--networks``), or, without one, freshly initialised networks of the
 default architecture with a random last layer (the cost does not depend on the weights);
 the face mask is the model's face charts at that resolution. The machine's 2 cores are
-shared with other work, so the load average is recorded with the numbers.
+shared with other work, so the load average is recorded with the numbers, and the CPU
+seconds too: on an idle machine the wall time is about CPU seconds / threads.
 
     .venv/bin/python scripts/bench_refine_maps.py --resolution 2048 [--networks models/refine] [--repeat 3]
 
-Result: results/bench_refine_maps/<resolution>.json.
+Result: results/bench_refine_maps/<resolution>_t<threads>.json.
 """
 
 from __future__ import annotations
@@ -51,28 +52,29 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--tile", type=int, default=infer.TileSettings.tile)
     ap.add_argument("--overlap", type=int, default=infer.TileSettings.overlap)
+    ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     nets = _networks(args)
     r = nets.resolution
     rng = np.random.default_rng(0)
     albedo = rng.uniform(0.1, 0.6, (r, r, 3)).astype(np.float32)
     normal = np.dstack([rng.normal(0, 0.1, (r, r, 2)), np.ones((r, r))]).astype(np.float32)
-    settings = infer.TileSettings(tile=args.tile, overlap=args.overlap, threads=2)
+    settings = infer.TileSettings(tile=args.tile, overlap=args.overlap, threads=args.threads)
     load_before = os.getloadavg()
     runs = []
     for _ in range(args.repeat):
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         _, _, stats = infer.refine(nets, albedo, normal, settings)
-        runs.append({"total_s": round(time.perf_counter() - t, 3), **stats})
-    doc = {"resolution": r, "threads": 2, "tile": args.tile, "overlap": args.overlap,
+        runs.append({"total_s": round(time.perf_counter() - t, 3), "cpu_s": round(time.process_time() - cpu, 3), **stats})
+    doc = {"resolution": r, "threads": args.threads, "tile": args.tile, "overlap": args.overlap,
            "networks": str(args.networks) if args.networks else "default architecture, untrained",
            "face_fraction": float(nets.face.mean()), "runs": runs,
-           "best_total_s": min(x["total_s"] for x in runs),
+           "best_total_s": min(x["total_s"] for x in runs), "best_cpu_s": min(x["cpu_s"] for x in runs),
            "load_average_before": load_before, "load_average_after": os.getloadavg()}
-    out = ROOT / "results" / "bench_refine_maps" / f"{r}.json"
+    out = ROOT / "results" / "bench_refine_maps" / f"{r}_t{args.threads}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1) + "\n")
-    print(json.dumps({k: doc[k] for k in ("resolution", "best_total_s", "load_average_before", "load_average_after")}))
+    print(json.dumps({k: doc[k] for k in ("resolution", "threads", "best_total_s", "best_cpu_s", "load_average_before", "load_average_after")}))
     print(f"wrote {out}")
 
 
