@@ -65,13 +65,15 @@ build_3dmm:
   out: models/augmented
 
 # refine-maps (docs/refine.md): the detail networks on the regional fit's maps. They train
-# ('snakemake models/refine', cached) on a population of their own, seed apart from the
-# bases' population and the evaluation heads', at resolution >= the bases' hi resolution.
+# ('snakemake models/refine', cached) on a population of their own, at resolution >= the
+# bases' hi resolution. The seed must differ from texture.seed (a head of the bases' own
+# population is fitted almost exactly: nothing to learn), demo.seed, albedo.seed,
+# build_3dmm.seed and the evaluation heads'.
 refine_maps:
   population: data/refine-population
   n_heads: 24
   shard_size: 12
-  seed: 3
+  seed: 11
   resolution: 1024    # maps of the population (the demo's bases are 256 / 1024)
   networks: models/refine
   budget_s: 600       # wall-clock training budget (the demo's short training)

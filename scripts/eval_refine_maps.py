@@ -8,7 +8,8 @@ networks (the "refined" row). Over the face charts:
   PSNR per bases region;
 - detail: LoG band energy ratio prediction / truth (1.0 = the truth's detail) and band PSNR,
   at sigma 1 and 2 texels of the high resolution;
-- normal-map mean angular error (degrees).
+- normal-map mean angular error (degrees) and the normals' detail ratio (LoG energy of
+  their x, y components, sigma 1).
 
     .venv/bin/python scripts/eval_refine_maps.py HELD_OUT_POPULATION --bases models/texture \
         --networks models/refine [--lo-blur 0.7] [--out results/eval_refine_maps]
@@ -40,7 +41,8 @@ def _row(pred_a, pred_n, true_a, true_n, face, labels, names):
     regions = {n: psnr(p_enc, t_enc, face & (labels == k)) for k, n in enumerate(names) if (face & (labels == k)).any()}
     return {"psnr_db": rep["normalised"]["psnr_db"], "ssim": rep["normalised"]["ssim"], "psnr_region_db": regions,
             **{f"detail_s{s:g}": metrics.detail(pred_a, true_a, face, s) for s in SIGMAS},
-            "normal_angular_error_deg": metrics.angular_error_deg(pred_n, true_n, face)}
+            "normal_angular_error_deg": metrics.angular_error_deg(pred_n, true_n, face),
+            "normal_detail_ratio_s1": metrics.normal_detail_ratio(pred_n, true_n, face, 1.0)}
 
 
 def _crops(path: Path, albedos, normals, labels, names, size: int = 192) -> None:
@@ -101,8 +103,9 @@ def main() -> None:
         f, r = row["fit"], row["refined"]
         print(f"{row['head']}: PSNR fit {f['psnr_db']:.2f} refined {r['psnr_db']:.2f} dB | detail(s1) "
               f"{f['detail_s1']['ratio']:.2f} -> {r['detail_s1']['ratio']:.2f} | normal err "
-              f"{f['normal_angular_error_deg']:.2f} -> {r['normal_angular_error_deg']:.2f} deg", flush=True)
-    keys = ["psnr_db", "ssim", "normal_angular_error_deg"]
+              f"{f['normal_angular_error_deg']:.2f} -> {r['normal_angular_error_deg']:.2f} deg, detail "
+              f"{f['normal_detail_ratio_s1']:.2f} -> {r['normal_detail_ratio_s1']:.2f}", flush=True)
+    keys = ["psnr_db", "ssim", "normal_angular_error_deg", "normal_detail_ratio_s1"]
     mean = {which: {**{k: float(np.mean([h[which][k] for h in heads])) for k in keys},
                     **{f"detail_s{s:g}": {m: float(np.mean([h[which][f"detail_s{s:g}"][m] for h in heads]))
                                           for m in ("ratio", "band_psnr_db")} for s in SIGMAS},

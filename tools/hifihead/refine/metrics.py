@@ -43,3 +43,16 @@ def angular_error_deg(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> 
     cos = np.clip((pred[mask] * truth[mask]).sum(-1) / np.maximum(
         np.linalg.norm(pred[mask], axis=-1) * np.linalg.norm(truth[mask], axis=-1), 1e-9), -1, 1)
     return float(np.degrees(np.arccos(cos)).mean())
+
+
+def normal_detail_ratio(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, sigma_px: float) -> float:
+    """LoG band energy of the normals' tangential components (x, y) of pred over truth's
+    (a flattened normal map has a low angular error but a ratio well below 1)."""
+    m = _inner(mask, sigma_px)
+
+    def energy(n: np.ndarray) -> float:
+        bands = [cv2.Laplacian(cv2.GaussianBlur(np.ascontiguousarray(n[..., c], np.float32), (0, 0), sigma_px),
+                               cv2.CV_32F) * np.float32(sigma_px ** 2) for c in (0, 1)]
+        return float(sum((b[m] ** 2).mean() for b in bands))
+
+    return energy(pred) / max(energy(truth), 1e-20)

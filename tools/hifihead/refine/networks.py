@@ -36,7 +36,7 @@ class GeneratorSpec:
 
 @dataclass(frozen=True)
 class DiscriminatorSpec:
-    in_channels: int          # condition + image channels
+    in_channels: int          # condition + image + residual channels
     width: int = 32
     layers: int = 3           # stride-2 convolutions (receptive field 34 / 70 px for 2 / 3)
 
@@ -88,7 +88,12 @@ class Generator(nn.Module):
 
 
 class Discriminator(nn.Module):
-    """pix2pix's PatchGAN: one real/fake logit per overlapping patch of (condition, image)."""
+    """pix2pix's PatchGAN: one real/fake logit per overlapping patch of (condition, image),
+    here also shown the image's difference from the fitted map, amplified: real and refined
+    patches differ only in fine detail a few thousandths of the signal, which a critic at
+    pix2pix's scale did not pick up within CPU budgets (its loss stayed at ln 2)."""
+
+    residual_gain = 10.0
 
     def __init__(self, spec: DiscriminatorSpec):
         super().__init__()
@@ -101,8 +106,8 @@ class Discriminator(nn.Module):
         layers += [nn.Conv2d(c_in, c_in, 4, padding=1), _act(), nn.Conv2d(c_in, 1, 4, padding=1)]
         self.net = nn.Sequential(*layers)
 
-    def forward(self, condition: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([condition, image], 1))
+    def forward(self, condition: torch.Tensor, image: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([condition, image, self.residual_gain * (image - base)], 1))
 
 
 # the two networks of refine-maps: input / output channels

@@ -99,7 +99,7 @@ class _Pair:
 
     def __init__(self, spec: GeneratorSpec, settings: TrainSettings):
         self.g = Generator(spec)
-        self.d = Discriminator(DiscriminatorSpec(spec.in_channels + spec.out_channels, settings.discriminator_width,
+        self.d = Discriminator(DiscriminatorSpec(spec.in_channels + 2 * spec.out_channels, settings.discriminator_width,
                                                  settings.discriminator_layers))
         self.opt_g = torch.optim.Adam(self.g.parameters(), lr=settings.lr, betas=settings.betas)
         self.opt_d = torch.optim.Adam(self.d.parameters(), lr=settings.lr, betas=settings.betas)
@@ -110,13 +110,14 @@ class _Pair:
         pred = post(self.g(x, base))
         # discriminator: real (x, truth) vs fake (x, pred)
         self.opt_d.zero_grad(set_to_none=True)
-        d_loss = 0.5 * (gan_loss(self.d(x, truth), True, mask) + gan_loss(self.d(x, pred.detach()), False, mask))
+        d_loss = 0.5 * (gan_loss(self.d(x, truth, base), True, mask)
+                        + gan_loss(self.d(x, pred.detach(), base), False, mask))
         d_loss.backward()
         self.opt_d.step()
         # generator
         self.opt_g.zero_grad(set_to_none=True)
         l1 = masked_mean((pred - truth).abs(), mask)
-        adv = gan_loss(self.d(x, pred), True, mask)
+        adv = gan_loss(self.d(x, pred, base), True, mask)
         name, reg = extra(pred)
         loss = s.w_l1 * l1 + s.w_gan * adv + reg
         loss.backward()
