@@ -7,7 +7,10 @@ Loss (the paper's, with a quadratic total variation so the minimum is one linear
 with I(c) the low-resolution albedo of all regions' modes (c in standard deviations, so
 ridge = 1e-3 is the MAP estimate for a per-texel colour noise of ~0.03 linear). The data and
 ridge terms are block-diagonal over regions; the TV term couples neighbouring regions at their
-borders (and its interior part smooths where w = 0). Its normal matrix depends on the bases
+borders (and its interior part smooths where w = 0); with the data term a sum over texels the paper's
+w_tv = 1e-4 barely acts, and the remaining steps between independently fitted regions are
+removed by a per-region smooth residual correction instead (``residual_correction``, on by
+default in ``synthesize`` given the target). Its normal matrix depends on the bases
 only and is precomputed with them (``tv_normal_matrix``), so a fit costs one
 (sum K_k)-square solve plus the weighted Gram matrices of the regions' low modes.
 """
@@ -22,6 +25,7 @@ from .regions import OUTSIDE
 
 W_TV = 1e-4
 RIDGE = 1e-3
+CORRECTION_SIGMA = 2.0      # lo texels (8 hi texels); on the demo the cheek/beard step fell from 3x the target's to 1.3x
 
 
 def neighbour_pairs(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -116,10 +120,48 @@ def _fit(bases, a: np.ndarray, w: np.ndarray, w_tv: float, ridge: float) -> dict
     return {name: c[offsets[k]:offsets[k + 1]].astype(np.float32) for k, name in enumerate(bases.regions)}
 
 
-def synthesize(bases, coeffs: dict[str, np.ndarray], rows_per_chunk: int = 1 << 19) -> tuple[np.ndarray, np.ndarray]:
+def fitted_lo(bases, coeffs: dict[str, np.ndarray]) -> np.ndarray:
+    """The low-resolution albedo (lo, lo, 3) float32 of the coefficients (0 off the charts)."""
+    out = np.zeros((bases.lo * bases.lo, 3), np.float32)
+    for k, name in enumerate(bases.regions):
+        mean, modes = bases.lo_part(k)
+        out[bases.index_lo[k]] = mean + modes @ np.asarray(coeffs[name], np.float32)
+    return out.reshape(bases.lo, bases.lo, 3)
+
+
+def residual_correction(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray, weight: np.ndarray,
+                        sigma: float = CORRECTION_SIGMA, prior: float = 0.02) -> np.ndarray:
+    """The fit's smooth colour residual, per region, at high resolution (hi, hi, 3) float32.
+
+    Each region's modes fit its texels on their own, so where the target's colour drifts
+    within a region (e.g. the lower face darker near the cheeks) the fitted regions meet with
+    a step at their border, which the weak TV term does not remove. The residual (target -
+    fit) of each region, Gaussian-smoothed (``sigma`` lo texels) by normalised convolution
+    within that region only (so a neighbour's step does not leak in; ``prior`` is a pseudo
+    weight pulling the correction to 0 where the region has little data), is upsampled and
+    added to that region's high-resolution texels: adjacent regions then agree with the
+    (continuous) target near their border, and the bases' detail is kept.
+    """
+    import cv2
+
+    res = (np.asarray(albedo_lo, np.float32) - fitted_lo(bases, coeffs)) * np.asarray(weight, np.float32)[..., None]
+    out = np.zeros((bases.hi * bases.hi, 3), np.float32)
+    for k in range(len(bases.regions)):
+        m = (bases.labels_lo == k).astype(np.float32)
+        num = cv2.GaussianBlur(res * m[..., None], (0, 0), sigma)
+        den = cv2.GaussianBlur(np.asarray(weight, np.float32) * m, (0, 0), sigma)
+        corr = num / (den + prior)[..., None]
+        up = cv2.resize(corr, (bases.hi, bases.hi), interpolation=cv2.INTER_LINEAR).reshape(-1, 3)
+        out[bases.index_hi[k]] = up[bases.index_hi[k]]
+    return out.reshape(bases.hi, bases.hi, 3)
+
+
+def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | None = None,
+               weight: np.ndarray | None = None, rows_per_chunk: int = 1 << 19) -> tuple[np.ndarray, np.ndarray]:
     """High-resolution maps of regional coefficients: albedo (hi, hi, 3) float32 linear RGB
     and unit tangent-space normals (hi, hi, 3) float32; texels off the charts hold their
-    nearest chart texel (as the population's maps)."""
+    nearest chart texel (as the population's maps). With the fit's target ``albedo_lo`` and
+    ``weight``, the albedo gets the per-region smooth residual (``residual_correction``)."""
     import torch
 
     h = bases.hi
@@ -143,6 +185,8 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], rows_per_chunk: int = 1 << 
             x[a:b] += (m @ ch).float().numpy()
         albedo[ih] = x[:3 * len(ih)].reshape(-1, 3)
         normal[ih] = x[3 * len(ih):].reshape(-1, 3)
+    if albedo_lo is not None:
+        albedo += residual_correction(bases, coeffs, albedo_lo, weight).reshape(-1, 3)
     rows, cols = bases.hi_fill()
     albedo = albedo.reshape(h, h, 3)[rows, cols]
     normal = normal.reshape(h, h, 3)[rows, cols]

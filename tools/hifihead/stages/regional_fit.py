@@ -1,0 +1,49 @@
+"""``hifihead regional-fit``: 2K albedo and normal maps from the views and optimize's fit.
+
+The paper's regional fitting (Sec. "Facial Reflectance Synthesis"): each view's texture is
+extracted with optimize's shape and poses, de-lit with its per-view SH lighting, unwrapped
+and Laplacian-pyramid blended into a low-resolution albedo; the regional pyramid bases
+(``hifihead model build-texture-bases``) are fitted to it (l2 + total variation + ridge) and
+the same coefficients give the high-resolution albedo and normal map. Output folder
+(written atomically)::
+
+    DIR/
+      regional-fit.json      schema data_schema/regional-fit.v1.schema.json (format
+                             hifihead.regional-fit/1): resolutions, files, per-region
+                             coefficient counts and coverage, per-view texel counts, timings
+      albedo_2048.exr/.png   fitted albedo of UV tile 0 (linear half EXR / sRGB PNG)
+      normal_2048.exr/.png   tangent-space normals (x = +u, y = +v "Y+", z = normal; PNG (n+1)/2)
+      delit_512.exr/.png     the de-lit blended albedo the fit starts from (0 where unseen)
+      weight_512.png         the fit's per-texel weight
+      coefficients.npz       per-region coefficients
+
+The "_2048" / "_512" names stay when the bases use other resolutions (the JSON has them).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+
+@click.command("regional-fit")
+@click.argument("views", type=click.Path(path_type=Path))
+@click.argument("optimize", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Folder to write (replaced if present).")
+@click.option("--bases", "bases_dir", type=click.Path(path_type=Path), default=Path("models/texture"),
+              show_default=True, help="Texture-bases package (hifihead model build-texture-bases).")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package of optimize's mesh.")
+@click.option("--hi", type=int, default=None, help="Required output resolution: bases of another one are an error.")
+@click.option("--w-tv", type=float, default=1e-4, show_default=True, help="Weight of the total-variation term.")
+@click.option("--ridge", type=float, default=1e-3, show_default=True, help="Weight of the coefficient prior.")
+def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
+                 w_tv: float, ridge: float) -> None:
+    """Fit the regional texture bases to the de-lit VIEWS (select-frames) using OPTIMIZE's
+    shape, poses and lighting; write the hi-resolution albedo and normal maps into OUT."""
+    from ..texture import pipeline
+
+    doc = pipeline.run(views, optimize, out, bases_dir, model_dir, hi=hi, w_tv=w_tv, ridge=ridge)
+    click.echo(f"wrote {out}: {doc['resolution']['hi']} px albedo + normal, coverage {doc['coverage']:.2f}, "
+               f"{doc['timings']['total_s']:.2f} s")

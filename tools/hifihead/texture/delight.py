@@ -1,0 +1,119 @@
+"""De-lit texture extraction: unwrap each view with optimize's shape and poses, divide out
+its SH shading, blend the views into one low-resolution albedo (paper Sec. "Facial
+Reflectance Synthesis", first step).
+
+Per view and texel of UV tile 0 (``fitting.texture_init``): the texel's surface point and
+normal in the camera (optimize's mesh and model -> camera pose), visibility by the z-buffer,
+colour sampled from the linear image, quality weight = cos(normal, view ray). The shading is
+optimize's model: irradiance = sum_k sh_k H_k(n) with the same basis (``render.deferred
+.sh_basis``) and the per-view 27 SH values, so albedo = colour / irradiance. Texels seen at
+a grazing angle (cos < ``min_cos``) or in an attached shadow (irradiance luminance below
+``shadow`` x the view's median) are dropped: their de-lit value divides noise by a small
+number. The views are then assigned and Laplacian-pyramid blended as fit-init does.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import artefacts
+from ..capture.camera import Intrinsics
+from ..color import luminance, srgb_decode
+from ..errors import InputError
+from ..fitting import texture_init as T
+from ..geometry import vertex_normals
+from ..model.package import MorphableModel
+
+MIN_COS = 0.26          # drop texels seen beyond ~75 degrees from the normal
+SHADOW = 0.35           # drop texels whose irradiance is below this fraction of the view's median
+
+
+@dataclass
+class DelitTexture:
+    albedo: np.ndarray               # (R, R, 3) float32 linear RGB, blended (0 where uncovered)
+    weight: np.ndarray               # (R, R) float32: the chosen view's cos weight, 0 = unknown
+    covered: np.ndarray              # (R, R) bool
+    views: list[dict[str, Any]] = field(default_factory=list)   # per-view texel counts
+
+
+def irradiance(normals: np.ndarray, sh27: np.ndarray) -> np.ndarray:
+    """(..., 3) unit camera-frame normals, 27 SH values (R's 9, G's 9, B's 9) -> (..., 3)
+    irradiance of optimize's shading model."""
+    import torch
+
+    from ..render.deferred import sh_basis
+
+    sh = np.asarray(sh27, np.float64).reshape(3, 9).T                            # (9, 3)
+    h = sh_basis(torch.from_numpy(np.ascontiguousarray(normals, np.float64))).numpy()
+    return (h @ sh).astype(np.float32)
+
+
+def view_shape(model: MorphableModel, vertices: np.ndarray, expressions: dict[str, float]) -> np.ndarray:
+    """The fitted neutral shape (N, 3) plus a view's expression weights {name: w}."""
+    if not expressions:
+        return vertices
+    V = np.asarray(vertices, np.float64).copy()
+    for name, w in expressions.items():
+        if name not in model.expression_names:
+            raise InputError(name, "expression of optimize.json not in the model package")
+        V += float(w) * np.asarray(model.expressions[model.expression_names.index(name)], np.float64)
+    return V
+
+
+def delit_unwrap(views_dir: Path, views_doc: dict, optimize_doc: dict, model: MorphableModel,
+                 vertices: np.ndarray, resolution: int, min_cos: float = MIN_COS, shadow: float = SHADOW,
+                 levels: int = 5) -> DelitTexture:
+    """Blend the de-lit textures of the views optimize used into a (R, R) albedo.
+
+    vertices: (N, 3) optimize's fitted neutral mesh (model coordinates, model topology).
+    """
+    by_key = {(v["group"], int(v["frame"])): v for v in views_doc["views"]}
+    used = optimize_doc["views_used"]
+    layout = T.texel_layout(model.uv, model.triangle_uv, model.face_triangles(), resolution)
+    colours, weights, hulls, stats = [], [], [], []
+    neutral = T.bake_texels(layout, vertices, vertex_normals(vertices, model.triangles), model.triangles)
+    for u in used:
+        v = by_key.get((u["group"], int(u["frame"])))
+        if v is None:
+            raise InputError(views_dir / "views.json", f"view {u['group']} frame {u['frame']} of optimize.json is missing")
+        expressions = u.get("expressions") or {}
+        V = view_shape(model, vertices, expressions)
+        P, N = T.bake_texels(layout, V, vertex_normals(V, model.triangles), model.triangles) if expressions else neutral
+        M = np.asarray(u["model_to_camera"], np.float64).reshape(4, 4)
+        R, t = M[:3, :3], M[:3, 3]
+        K = Intrinsics.from_json(v["color_intrinsics"])
+        img = artefacts.read_image(views_dir / v["color"])
+        if img.ndim != 3 or img.shape[0] != K.height or img.shape[1] != K.width:
+            raise InputError(views_dir / v["color"], f"image shape {img.shape} does not match its intrinsics")
+        lin = srgb_decode(img[..., :3].astype(np.float32) / 255.0)
+        Pc, Nc = P @ R.T + t, N @ R.T
+        col, w, pix = T.unwrap_view(V @ R.T + t, None, model.triangles, layout, lin, K, texels=(Pc, Nc))
+        n = Nc / np.maximum(np.linalg.norm(Nc, axis=-1, keepdims=True), 1e-12)
+        irr = irradiance(n, u["sh"])
+        lum = luminance(irr)
+        seen = w > 0
+        median = float(np.median(lum[seen])) if seen.any() else 1.0
+        grazing = seen & (w < min_cos)
+        shadowed = seen & ~grazing & (lum < shadow * median)
+        w = np.where(grazing | shadowed, 0.0, w).astype(np.float32)
+        delit = np.where((w > 0)[..., None], col / np.maximum(irr, 1e-3), 0.0).astype(np.float32)
+        pts2d = np.array([[np.nan, np.nan] if p is None else p for p in v["landmarks"]["points2d"]], np.float64)
+        hulls.append(T.sample_mask(T.hull_mask(pts2d, K), pix))
+        colours.append(delit), weights.append(w)
+        stats.append({"group": u["group"], "frame": int(u["frame"]), "texels_seen": int(seen.sum()),
+                      "dropped_grazing": int(grazing.sum()), "dropped_shadow": int(shadowed.sum()),
+                      "median_irradiance": median})
+    names = [u["group"] for u in used]
+    front = names.index("front") if "front" in names else 0
+    masks = T.view_masks(weights, hulls, front=front)
+    blend, covered = T.pyramid_blend(colours, masks, levels=levels)
+    covered &= layout.mask
+    weight = np.where(covered, (masks * np.stack(weights)).sum(0), 0.0).astype(np.float32)
+    for s, m in zip(stats, masks):
+        s["texels_used"] = int((m > 0).sum())
+    return DelitTexture(np.where(covered[..., None], np.clip(blend, 0.0, 1.0), 0.0).astype(np.float32),
+                        weight, covered, stats)

@@ -1,0 +1,118 @@
+"""regional-fit: de-lit unwrap of the views -> regional bases fit at lo -> hi albedo + normal.
+
+Output folder (written atomically; names per the shared contract, "_2048" / "_512" kept
+whatever the bases' resolutions, the JSON says the real ones)::
+
+    DIR/regional-fit.json      format hifihead.regional-fit/1
+    DIR/albedo_2048.exr/.png   fitted albedo, tile 0, linear half EXR / sRGB PNG, hi resolution
+    DIR/normal_2048.exr/.png   tangent-space unit normals (population convention), PNG (n + 1) / 2
+    DIR/delit_512.exr/.png     the de-lit, unwrapped, blended albedo (lo), 0 where unseen
+    DIR/weight_512.png         the fit's per-texel weight (0..255)
+    DIR/coefficients.npz       per-region coefficients (one std units), keyed by region
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import artefacts
+from ..color import srgb_encode
+from ..errors import InputError
+from ..model import package
+from . import bases as tb
+from . import delight, regional
+
+FORMAT = "hifihead.regional-fit/1"
+VIEWS_FORMAT = "hifihead.views/1"
+OPTIMIZE_FORMAT = "hifihead.optimize/1"
+NORMAL_CONVENTION = ("tangent space: x = +u tangent, y = +v bitangent (up the image, OpenGL / MikkTSpace 'Y+'), "
+                     "z = surface normal; EXR unit vectors, PNG (n + 1) / 2")
+
+
+def srgb_png(linear: np.ndarray) -> np.ndarray:
+    return np.round(srgb_encode(np.clip(linear, 0, 1)) * 255).astype(np.uint8)
+
+
+def normal_png(normal: np.ndarray) -> np.ndarray:
+    return np.round(np.clip((normal + 1.0) * 0.5, 0, 1) * 255).astype(np.uint8)
+
+
+def check_bases(bases: tb.RegionalBases, model: package.MorphableModel, root: Path, hi: int | None) -> None:
+    """Bases built for another topology, UV layout or output resolution are input errors."""
+    n = bases.manifest.get("model", {}).get("n_vertices")
+    if n != model.n_vertices:
+        raise InputError(root, f"bases built for a model of {n} vertices, the model has {model.n_vertices}")
+    if hi is not None and bases.hi != hi:
+        raise InputError(root, f"bases at {bases.hi} px, {hi} px requested")
+
+
+def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path,
+        hi: int | None = None, w_tv: float = regional.W_TV, ridge: float = regional.RIDGE,
+        min_cos: float = delight.MIN_COS, shadow: float = delight.SHADOW) -> dict:
+    """Run regional-fit; writes OUT atomically and returns the regional-fit.json document."""
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    opt = artefacts.read_json(optimize_dir / "optimize.json", OPTIMIZE_FORMAT)
+    views_doc = artefacts.read_json(views_dir / "views.json", VIEWS_FORMAT)
+    model = package.load(model_dir)
+    bases = tb.load(bases_dir)
+    check_bases(bases, model, bases_dir, hi)
+    mesh = artefacts.read_ply(optimize_dir / opt["files"]["mesh"])
+    V = np.asarray(mesh["vertices"], np.float64)
+    if V.shape != model.mean.shape:
+        raise InputError(optimize_dir / opt["files"]["mesh"], f"{len(V)} vertices, the model has {model.n_vertices}")
+    timings["load_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    tex = delight.delit_unwrap(views_dir, views_doc, opt, model, V, bases.lo, min_cos=min_cos, shadow=shadow)
+    if not tex.covered.any():
+        raise InputError(views_dir, "no face texel is visible in any view")
+    inside = bases.labels_lo != 255
+    if (tex.covered & ~inside).sum() > 0.01 * inside.sum():
+        raise InputError(bases_dir, "the bases' face charts do not match the model's UV layout")
+    timings["delight_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    coeffs = regional.fit_coefficients(bases, tex.albedo, tex.weight, w_tv=w_tv, ridge=ridge)
+    timings["fit_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    albedo, normal = regional.synthesize(bases, coeffs, tex.albedo, tex.weight)
+    timings["synthesize_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    files = {"albedo": "albedo_2048.exr", "albedo_preview": "albedo_2048.png", "normal": "normal_2048.exr",
+             "normal_preview": "normal_2048.png", "delit": "delit_512.exr", "delit_preview": "delit_512.png",
+             "weight": "weight_512.png", "coefficients": "coefficients.npz"}
+    with artefacts.atomic_dir(out) as tmp:
+        artefacts.write_exr(tmp / files["albedo"], albedo, half=True)
+        artefacts.write_image(tmp / files["albedo_preview"], srgb_png(albedo))
+        artefacts.write_exr(tmp / files["normal"], normal, half=True)
+        artefacts.write_image(tmp / files["normal_preview"], normal_png(normal))
+        artefacts.write_exr(tmp / files["delit"], tex.albedo)
+        artefacts.write_image(tmp / files["delit_preview"], srgb_png(tex.albedo))
+        artefacts.write_image(tmp / files["weight"], np.round(np.clip(tex.weight, 0, 1) * 255).astype(np.uint8))
+        np.savez(tmp / files["coefficients"], **coeffs)
+        timings["write_s"] = time.perf_counter() - t
+        timings["total_s"] = time.perf_counter() - t0
+        doc = {
+            "inputs": {"views": str(views_dir), "optimize": str(optimize_dir), "bases": str(bases_dir),
+                       "model": str(model_dir)},
+            "resolution": {"lo": bases.lo, "hi": bases.hi},
+            "uv_tile": 0,
+            "color": "linear sRGB primaries, diffuse albedo (EXR half float); PNG sRGB-encoded",
+            "normal": NORMAL_CONVENTION,
+            "files": files,
+            "regions": {name: {"n_coefficients": int(len(c)), "texels_lo": int(len(bases.index_lo[k])),
+                               "coverage": float(tex.covered.ravel()[bases.index_lo[k]].mean())
+                               if len(bases.index_lo[k]) else 0.0}
+                        for k, (name, c) in enumerate(coeffs.items())},
+            "settings": {"w_tv": w_tv, "ridge": ridge, "min_cos": min_cos, "shadow": shadow},
+            "coverage": float(tex.covered[inside].mean()),
+            "views": tex.views,
+            "timings": timings,
+        }
+        artefacts.write_json(tmp / "regional-fit.json", doc, FORMAT)
+    return doc
