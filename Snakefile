@@ -18,6 +18,7 @@ include: "rules/select_frames.smk"
 include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
 include: "rules/optimize.smk"
+include: "rules/texture.smk"
 include: "rules/build_3dmm.smk"
 
 
@@ -29,3 +30,4 @@ rule all:
         expand(rules.select_frames.output.views, capture=list(config["captures"])),
         expand(rules.fit_init.output.fit, capture=list(config["captures"])),
         expand(rules.optimize.output.fit, capture=list(config["captures"])),
+        expand(rules.regional_fit.output.fit, capture=list(config["captures"])),

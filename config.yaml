@@ -35,6 +35,24 @@ albedo:
   resolution: 512
   out: models/albedo
 
+# Regional pyramid bases and regional-fit (`hifihead model build-texture-bases`,
+# `hifihead regional-fit`): a synthetic population of its own (n_heads maps; per region
+# min(components, n_heads - 1) modes). The paper (and the CLIs' defaults) use 200 heads at
+# 2048 px hi / 512 lo; that population takes ~15 min to generate and the build ~30 min on
+# 2 cores, the package ~1.6 GB at 32 modes. The demo settings below keep the workflow's
+# extra time to a few minutes: 40 heads at 1024 hi / 256 lo (the demo head's own maps are
+# 1024 px). For real captures set hi: 2048, lo: 512 (and n_heads: 200).
+# The seed must differ from demo.seed, albedo.seed, build_3dmm.seed and the evaluation heads'.
+texture:
+  population: data/texture-population
+  n_heads: 40
+  shard_size: 20      # heads per population job
+  seed: 3
+  hi: 1024            # output maps (albedo_2048 / normal_2048 keep their names; the JSON says the size)
+  lo: 256             # fitting resolution (the de-lit unwrap)
+  components: 32      # modes kept per region
+  out: models/texture
+
 # optimize: the multiview RGB-D optimisation (hifihead optimize). `model` is the shape basis
 # (the ICT package, or build_3dmm.out once built); every other key is a setting of
 # hifihead/fitting/settings.py (defaults shown; any may be left out). Units of the weights:
