@@ -41,7 +41,18 @@ import click
 def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
                  w_tv: float, ridge: float) -> None:
     """Fit the regional texture bases to the de-lit VIEWS (select-frames) using OPTIMIZE's
-    shape, poses and lighting; write the hi-resolution albedo and normal maps into OUT."""
+    shape, poses and lighting; write the hi-resolution albedo and normal maps into OUT.
+
+    \b
+    OUT/regional-fit.json     schema data_schema/regional-fit.v1.schema.json
+    OUT/albedo_2048.exr/.png  albedo, UV tile 0 (linear half EXR / sRGB PNG)
+    OUT/normal_2048.exr/.png  tangent-space normals (x = +u, y = +v "Y+"; PNG (n+1)/2)
+    OUT/delit_512.exr/.png    the de-lit blended albedo the fit starts from
+    OUT/weight_512.png        the fit's per-texel weight
+    OUT/coefficients.npz      per-region coefficients
+
+    The names keep "_2048" / "_512" whatever the bases' resolutions (the JSON has them).
+    """
     from ..texture import pipeline
 
     doc = pipeline.run(views, optimize, out, bases_dir, model_dir, hi=hi, w_tv=w_tv, ridge=ridge)
