@@ -13,6 +13,7 @@ whatever the bases' resolutions, the JSON says the real ones)::
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 
@@ -49,10 +50,34 @@ def check_bases(bases: tb.RegionalBases, model: package.MorphableModel, root: Pa
         raise InputError(root, f"bases at {bases.hi} px, {hi} px requested")
 
 
+@contextlib.contextmanager
+def single_threaded():
+    """One BLAS and one torch thread: every array here is small or tall and skinny, and on a
+    loaded 2-core machine worker threads only spin (measured: the de-lit unwrap 22.9 s wall /
+    3.0 s CPU with the default threads, 8.6 s / 1.0 s with one)."""
+    import torch
+
+    from ..fitting.init_pipeline import _one_blas_thread
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with _one_blas_thread():
+            yield
+    finally:
+        torch.set_num_threads(n)
+
+
 def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path,
         hi: int | None = None, w_tv: float = regional.W_TV, ridge: float = regional.RIDGE,
         min_cos: float = delight.MIN_COS, shadow: float = delight.SHADOW) -> dict:
     """Run regional-fit; writes OUT atomically and returns the regional-fit.json document."""
+    with single_threaded():
+        return _run(views_dir, optimize_dir, out, bases_dir, model_dir, hi, w_tv, ridge, min_cos, shadow)
+
+
+def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
+         w_tv: float, ridge: float, min_cos: float, shadow: float) -> dict:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     opt = artefacts.read_json(optimize_dir / "optimize.json", OPTIMIZE_FORMAT)
