@@ -48,18 +48,20 @@ def main() -> None:
         peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20      # kB -> GiB
         size = sum(f.stat().st_size for f in out.iterdir()) / 2**20
         from hifihead.texture import bases, regional
+        from hifihead.texture.pipeline import single_threaded
 
         t = time.perf_counter()
         b = bases.load(out)
         load_s = time.perf_counter() - t
         lo = np.full((b.lo, b.lo, 3), 0.3, np.float32)
         w = np.ones((b.lo, b.lo), np.float32)
-        t = time.perf_counter()
-        c = regional.fit_coefficients(b, lo, w)
-        fit_s = time.perf_counter() - t
-        t = time.perf_counter()
-        regional.synthesize(b, c)
-        synth_s = time.perf_counter() - t
+        with single_threaded():                      # as regional-fit runs them
+            t = time.perf_counter()
+            c = regional.fit_coefficients(b, lo, w)
+            fit_s = time.perf_counter() - t
+            t = time.perf_counter()
+            regional.synthesize(b, c)
+            synth_s = time.perf_counter() - t
         print(f"build-texture-bases {args.dataset}: {b.manifest['source']['n_heads']} heads, {args.lo}/{args.hi} px, "
               f"{sum(b.n_components)} modes")
         print(f"  build wall {wall:.1f} s, peak RSS {peak:.2f} GiB")
