@@ -23,6 +23,7 @@ STAGES = {
     "fit-init": ("fit_init", "fit_init"),
     "optimize": ("optimize", "optimize"),
     "refine-maps": ("refine_maps", "refine_maps"),
+    "regional-fit": ("regional_fit", "regional_fit"),
     "baseline": ("baseline", "baseline"),
     "score": ("score", "score"),
     "build-3dmm": ("build_3dmm", "build_3dmm"),
