@@ -31,5 +31,5 @@ rule all:
         expand(rules.select_frames.output.views, capture=list(config["captures"])),
         expand(rules.fit_init.output.fit, capture=list(config["captures"])),
         expand(rules.optimize.output.fit, capture=list(config["captures"])),
-        expand(rules.refine_maps.output.maps, capture=list(config["captures"])),
         expand(rules.regional_fit.output.fit, capture=list(config["captures"])),
+        expand(rules.refine_maps.output.maps, capture=list(config["captures"])),

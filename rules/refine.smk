@@ -9,7 +9,6 @@ RM = config["refine_maps"]
 REFINE_POPULATION = RM["population"]
 REFINE_DIR = RM["networks"]
 REFINE_SHARDS = -(-RM["n_heads"] // RM["shard_size"])
-TEXTURE_BASES_DIR = (config.get("texture") or {}).get("out", "models/texture")
 
 
 rule refine_population_shard:
@@ -66,7 +65,7 @@ rule refine_population_index:
 rule train_refine:
     input:
         index=rules.refine_population_index.output[0],
-        bases=TEXTURE_BASES_DIR,
+        bases=rules.texture_bases.output.bases,
     output:
         networks=directory(REFINE_DIR),
     log:
@@ -90,7 +89,7 @@ rule train_refine:
 
 rule refine_maps:
     input:
-        regional=f"{RESULTS}/{{capture}}/regional-fit",
+        regional=rules.regional_fit.output.fit,
         networks=REFINE_DIR,
     output:
         maps=directory(f"{RESULTS}/{{capture}}/refine-maps"),
