@@ -18,12 +18,14 @@ include: "rules/select_frames.smk"
 include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
 include: "rules/optimize.smk"
+include: "rules/texture.smk"
 include: "rules/build_3dmm.smk"
 include: "rules/score.smk"
 include: "rules/report.smk"
 include: "rules/export.smk"
 include: "rules/head.smk"
 include: "rules/rig.smk"
+include: "rules/refine.smk"
 
 
 rule all:
@@ -35,3 +37,5 @@ rule all:
         expand(rules.fit_init.output.fit, capture=list(config["captures"])),
         expand(rules.optimize.output.fit, capture=list(config["captures"])),
         expand(rules.report.output.report, capture=list(config["captures"])),
+        expand(rules.regional_fit.output.fit, capture=list(config["captures"])),
+        expand(rules.refine_maps.output.maps, capture=list(config["captures"])),

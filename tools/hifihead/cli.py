@@ -29,6 +29,8 @@ STAGES = {
     "rig": ("rig", "rig"),
     "export": ("export", "export"),
     "report": ("report", "report"),
+    "regional-fit": ("regional_fit", "regional_fit"),
+    "refine-maps": ("refine_maps", "refine_maps"),
     "baseline": ("baseline", "baseline"),
     "score": ("score", "score"),
     "build-3dmm": ("build_3dmm", "build_3dmm"),

@@ -111,3 +111,97 @@ def build_head(population: Path, out: Path, model_dir: Path, components: int | N
     v = built.variance
     click.echo(f"wrote {path}: {built.n_components} modes over {len(built.vertices)} vertices "
                f"({100 * float(v[:min(10, len(v))].sum() / max(v.sum(), 1e-30)):.1f}% variance in the first 10)")
+@model.command("build-texture-bases")
+@click.argument("dataset", type=click.Path(path_type=Path))
+@click.option("--out", required=True, type=click.Path(path_type=Path),
+              help="Texture-bases package folder to write, e.g. models/texture.")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package whose UVs and landmarks define the regions.")
+@click.option("--lo", type=int, default=512, show_default=True, help="Fitting resolution (the de-lit unwrap's).")
+@click.option("--hi", type=int, default=2048, show_default=True, help="Output resolution (a multiple of --lo).")
+@click.option("--components", type=int, default=32, show_default=True,
+              help="Modes kept per region (at most heads - 1): size and synthesis time grow with it "
+                   "(40 heads at 2048: ~6 MiB per region-mode, synthesis ~1.5 s CPU for 39).")
+def build_texture_bases(dataset: Path, out: Path, model_dir: Path, lo: int, hi: int, components: int | None) -> None:
+    """Build the regional pyramid bases from the head dataset DATASET into OUT.
+
+    DATASET: a head-dataset folder (dataset.json, subjects/NNNN/albedo.exr and normal.exr of
+    UV tile 0), e.g. 'hifihead synth heads'. The face tile is split into 8 regions by kind
+    of detail (brows, eyes, nose, lips, cheeks, forehead, beard, rest); per region one PCA of
+    the heads' (albedo LO, albedo HI, normal HI) texels, streamed (memory: one chunk of all
+    heads, not the dataset).
+
+    OUT gets texture-bases.json (schema data_schema/texture-bases.v1.schema.json),
+    regions.npz and regions.png (the region labels), mean.npy, basis_<region>.npy (float16,
+    one std per mode) and tv.npz (the fit's precomputed total-variation matrix).
+    """
+    from ..model import package
+    from ..progress import progress
+    from ..texture import bases
+
+    if lo < 8:
+        raise click.BadParameter("must be at least 8", param_hint="--lo")
+    if hi < lo or hi % lo:
+        raise click.BadParameter(f"must be a multiple of --lo ({lo})", param_hint="--hi")
+    if components is not None and components < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--components")
+    m = package.load(model_dir)
+    path = bases.build_from_dataset(m, dataset, out, lo, hi, components,
+                                    iterate=lambda ids: progress(ids, "heads", len(ids)))
+    doc = bases.load(out).manifest
+    size = sum(f.stat().st_size for f in Path(out).iterdir())
+    click.echo(f"wrote {path}: 8 regions, {sum(r['n_components'] for r in doc['regions'])} modes, "
+               f"{lo}/{hi} px, {size / 2**20:.1f} MiB")
+
+@model.command("train-refine")
+@click.argument("population", type=click.Path(path_type=Path))
+@click.option("--bases", "bases_dir", type=click.Path(path_type=Path), default=Path("models/texture"), show_default=True,
+              help="Regional pyramid bases (hifihead model build-texture-bases): regions, resolutions and the fit.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Networks folder to write, e.g. models/refine.")
+@click.option("--budget-s", type=float, default=600.0, show_default=True, help="Wall-clock training budget (seconds).")
+@click.option("--steps", type=int, default=None, help="Stop after this many steps (a reproducible length; the budget still caps).")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of augmentation, patches and weights.")
+@click.option("--patch", type=int, default=96, show_default=True, help="Training patch size (texels, multiple of 32).")
+@click.option("--batch", type=int, default=6, show_default=True, help="Patches per step.")
+@click.option("--threads", type=int, default=1, show_default=True,
+              help="Torch CPU threads (1: on a shared 2-core machine a second thread mostly waits).")
+@click.option("--quiet", is_flag=True, help="No per-step loss lines.")
+def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, steps: int | None, seed: int,
+                 patch: int, batch: int, threads: int, quiet: bool) -> None:
+    """Train refine-maps' albedo and normal networks on POPULATION into OUT.
+
+    POPULATION: a head dataset (hifihead synth heads) with albedo.exr and normal.exr at least
+    at the bases' high resolution; best a population the bases were NOT built from, so that
+    the regional fit of its heads is as imperfect as on a new capture. Each training head is
+    augmented (regions of other heads swapped in, Reinhard colour transfer), fitted with
+    regional-fit's regional fit, and cut into face patches (see docs/refine.md).
+
+    OUT gets refine.json (schema data_schema/refine-networks.v1.schema.json: networks, file
+    checksums, training record and loss history), albedo_net.pt, normal_net.pt,
+    face_mask.png and loss_curve.png.
+    """
+    from ..refine import curve, package, train, training_data
+    from ..texture import bases as texture_bases
+
+    if patch < 32 or patch % 32:
+        raise click.BadParameter("must be a positive multiple of 32", param_hint="--patch")
+    if budget_s <= 0 or batch < 1:
+        raise click.BadParameter("budget and batch must be positive", param_hint="--budget-s/--batch")
+    bases = texture_bases.load(bases_dir)
+    data = training_data.from_bases(population, bases)
+    settings = train.TrainSettings(budget_s=budget_s, max_steps=steps, seed=seed, patch=patch, batch=batch,
+                                   threads=threads)
+    report = (lambda row: None) if quiet else (
+        lambda row: click.echo(f"step {row['step']} {row['seconds']:.0f}s heads {row['heads']} "
+                               f"albedo L1 {row['albedo_l1']:.4f} normal L1 {row['normal_l1']:.4f}", err=True))
+    result = train.train(data.store, data.regions, data.face, data.degrade, settings, report)
+    manifest = {
+        "source": {"population": str(population), "n_heads": len(data.store), "bases": str(bases_dir),
+                   "bases_source": bases.manifest.get("source"), "regions": data.region_names},
+        "training": {"settings": settings.to_dict(), "steps": result.steps, "heads_seen": result.heads_seen,
+                     "seconds": round(result.seconds, 1), "data_seconds": round(result.data_seconds, 1),
+                     "history": result.history},
+    }
+    png = curve.loss_curve_png(result.history) if result.history else None
+    path = package.save(out, result.albedo, result.normal, data.face, manifest, png)
+    click.echo(f"wrote {path}: {result.steps} steps on {result.heads_seen} augmented heads in {result.seconds:.0f} s")

@@ -1,0 +1,194 @@
+"""Regional fitting: coefficients of the regional pyramid bases from a low-resolution albedo.
+
+Loss (the paper's, with a quadratic total variation so the minimum is one linear solve):
+
+    L(c) = sum_texels w |I(c) - I_init|^2 + w_tv sum_neighbours |I(c)_p - I(c)_q|^2 + ridge |c|^2
+
+with I(c) the low-resolution albedo of all regions' modes (c in standard deviations, so
+ridge = 1e-3 is the MAP estimate for a per-texel colour noise of ~0.03 linear). The data and
+ridge terms are block-diagonal over regions; the TV term couples neighbouring regions at their
+borders (and its interior part smooths where w = 0); with the data term a sum over texels the paper's
+w_tv = 1e-4 barely acts, and the remaining steps between independently fitted regions are
+removed by a per-region smooth residual correction instead (``residual_correction``, on by
+default in ``synthesize`` given the target). Its normal matrix depends on the bases
+only and is precomputed with them (``tv_normal_matrix``), so a fit costs one
+(sum K_k)-square solve plus the weighted Gram matrices of the regions' low modes.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from .regions import OUTSIDE
+
+W_TV = 1e-4
+RIDGE = 1e-3
+CORRECTION_SIGMA = 2.0      # lo texels (8 hi texels); on the demo the cheek/beard step fell from 3x the target's to 1.3x
+
+
+def neighbour_pairs(labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat texel index pairs (P,), (P,) of horizontal and vertical neighbours both on the charts."""
+    idx = np.arange(labels.size).reshape(labels.shape)
+    ok = labels != OUTSIDE
+    h = ok[:, :-1] & ok[:, 1:]
+    v = ok[:-1, :] & ok[1:, :]
+    return (np.concatenate([idx[:, :-1][h], idx[:-1, :][v]]), np.concatenate([idx[:, 1:][h], idx[1:, :][v]]))
+
+
+def _difference_blocks(bases) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Per region k: the pairs touching it (rows_k,) and the modes' differences over them
+    (len(rows_k) * 3, K_k) float32; plus the mean map's differences (P, 3)."""
+    p, q = neighbour_pairs(bases.labels_lo)
+    flat = bases.labels_lo.ravel()
+    local = np.full(flat.size, -1, np.int64)
+    mean_map = np.zeros((flat.size, 3), np.float32)
+    for k, il in enumerate(bases.index_lo):
+        local[il] = np.arange(len(il))
+        mean_map[il] = bases.lo_part(k)[0]
+    rows, blocks = [], []
+    for k in range(len(bases.regions)):
+        _, modes = bases.lo_part(k)                                # (n_k, 3, K)
+        in_p, in_q = flat[p] == k, flat[q] == k
+        r = np.flatnonzero(in_p | in_q)
+        e = np.zeros((len(r), 3, modes.shape[2]), np.float32)
+        sel = in_p[r]
+        e[sel] += modes[local[p[r[sel]]]]
+        sel = in_q[r]
+        e[sel] -= modes[local[q[r[sel]]]]
+        rows.append(r)
+        blocks.append(e.reshape(len(r) * 3, -1))
+    return rows, blocks, mean_map[p] - mean_map[q]
+
+
+def tv_normal_matrix(bases) -> tuple[np.ndarray, np.ndarray]:
+    """The TV term's normal matrix T (K, K) float64 over all regions' modes (in order) and
+    T's linear term t (K,) from the mean: TV(c) = c^T T c + 2 t^T c + const."""
+    rows, blocks, dmean = _difference_blocks(bases)
+    offsets = np.concatenate([[0], np.cumsum([b.shape[1] for b in blocks])])
+    T = np.zeros((offsets[-1], offsets[-1]), np.float64)
+    t = np.zeros(offsets[-1], np.float64)
+    for k in range(len(blocks)):
+        ek = blocks[k].reshape(len(rows[k]), 3, -1)
+        t[offsets[k]:offsets[k + 1]] = np.einsum("pck,pc->k", ek, dmean[rows[k]], optimize=True)
+        for j in range(k, len(blocks)):
+            common, ik, ij = np.intersect1d(rows[k], rows[j], assume_unique=True, return_indices=True)
+            if not len(common):
+                continue
+            a = ek[ik].reshape(len(common) * 3, -1)
+            b = blocks[j].reshape(len(rows[j]), 3, -1)[ij].reshape(len(common) * 3, -1)
+            T[offsets[k]:offsets[k + 1], offsets[j]:offsets[j + 1]] = a.T.astype(np.float64) @ b
+            T[offsets[j]:offsets[j + 1], offsets[k]:offsets[k + 1]] = T[offsets[k]:offsets[k + 1], offsets[j]:offsets[j + 1]].T
+    return T, t
+
+
+def fit_coefficients(bases, albedo_lo: np.ndarray, weight: np.ndarray, w_tv: float = W_TV,
+                     ridge: float = RIDGE) -> dict[str, np.ndarray]:
+    """Regional coefficients {region: (K_k,) float32} fitted to a low-resolution albedo.
+
+    albedo_lo: (lo, lo, 3) float32 linear RGB; weight: (lo, lo) float32 >= 0 per texel
+    confidence (0 = unknown: those texels are filled by the bases, the TV and the prior).
+    """
+    a = np.asarray(albedo_lo, np.float32).reshape(-1, 3)
+    w = np.asarray(weight, np.float32).ravel()
+    if a.shape[0] != bases.lo * bases.lo or w.shape[0] != a.shape[0]:
+        raise ValueError(f"albedo {np.shape(albedo_lo)} / weight {np.shape(weight)} do not match the bases' {bases.lo}")
+    from ..fitting.init_pipeline import _one_blas_thread
+
+    with _one_blas_thread():            # tall-skinny GEMMs: OpenBLAS threads only spin (measured 15x slower)
+        return _fit(bases, a, w, w_tv, ridge)
+
+
+def _fit(bases, a: np.ndarray, w: np.ndarray, w_tv: float, ridge: float) -> dict[str, np.ndarray]:
+    sizes = bases.n_components
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    lhs = w_tv * bases.tv_matrix + ridge * np.eye(offsets[-1])
+    rhs = -w_tv * bases.tv_mean
+    for k, il in enumerate(bases.index_lo):
+        mean, modes = bases.lo_part(k)                                   # (n, 3, K)
+        wk = w[il]
+        if not (wk > 0).any():
+            continue
+        # texels with w = 0 add nothing: no selection copy, one weighted copy and one GEMM
+        B = modes.reshape(-1, sizes[k])
+        wb = (modes * wk[:, None, None]).reshape(-1, sizes[k])
+        s = slice(offsets[k], offsets[k + 1])
+        lhs[s, s] += (wb.T @ B).astype(np.float64)
+        rhs[s] += (wb.T @ (a[il] - mean).ravel()).astype(np.float64)
+    c = np.linalg.solve(lhs, rhs)
+    return {name: c[offsets[k]:offsets[k + 1]].astype(np.float32) for k, name in enumerate(bases.regions)}
+
+
+def fitted_lo(bases, coeffs: dict[str, np.ndarray]) -> np.ndarray:
+    """The low-resolution albedo (lo, lo, 3) float32 of the coefficients (0 off the charts)."""
+    out = np.zeros((bases.lo * bases.lo, 3), np.float32)
+    for k, name in enumerate(bases.regions):
+        mean, modes = bases.lo_part(k)
+        out[bases.index_lo[k]] = mean + modes @ np.asarray(coeffs[name], np.float32)
+    return out.reshape(bases.lo, bases.lo, 3)
+
+
+def residual_correction(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray, weight: np.ndarray,
+                        sigma: float = CORRECTION_SIGMA, prior: float = 0.02) -> np.ndarray:
+    """The fit's smooth colour residual, per region, at high resolution (hi, hi, 3) float32.
+
+    Each region's modes fit its texels on their own, so where the target's colour drifts
+    within a region (e.g. the lower face darker near the cheeks) the fitted regions meet with
+    a step at their border, which the weak TV term does not remove. The residual (target -
+    fit) of each region, Gaussian-smoothed (``sigma`` lo texels) by normalised convolution
+    within that region only (so a neighbour's step does not leak in; ``prior`` is a pseudo
+    weight pulling the correction to 0 where the region has little data), is upsampled and
+    added to that region's high-resolution texels: adjacent regions then agree with the
+    (continuous) target near their border, and the bases' detail is kept.
+    """
+    import cv2
+
+    res = (np.asarray(albedo_lo, np.float32) - fitted_lo(bases, coeffs)) * np.asarray(weight, np.float32)[..., None]
+    out = np.zeros((bases.hi * bases.hi, 3), np.float32)
+    for k in range(len(bases.regions)):
+        m = (bases.labels_lo == k).astype(np.float32)
+        num = cv2.GaussianBlur(res * m[..., None], (0, 0), sigma)
+        den = cv2.GaussianBlur(np.asarray(weight, np.float32) * m, (0, 0), sigma)
+        corr = num / (den + prior)[..., None]
+        up = cv2.resize(corr, (bases.hi, bases.hi), interpolation=cv2.INTER_LINEAR).reshape(-1, 3)
+        out[bases.index_hi[k]] = up[bases.index_hi[k]]
+    return out.reshape(bases.hi, bases.hi, 3)
+
+
+def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | None = None,
+               weight: np.ndarray | None = None, rows_per_chunk: int = 1 << 19) -> tuple[np.ndarray, np.ndarray]:
+    """High-resolution maps of regional coefficients: albedo (hi, hi, 3) float32 linear RGB
+    and unit tangent-space normals (hi, hi, 3) float32; texels off the charts hold their
+    nearest chart texel (as the population's maps). With the fit's target ``albedo_lo`` and
+    ``weight``, the albedo gets the per-region smooth residual (``residual_correction``)."""
+    import torch
+
+    h = bases.hi
+    albedo = np.zeros((h * h, 3), np.float32)
+    normal = np.zeros((h * h, 3), np.float32)
+    for k, name in enumerate(bases.regions):
+        n_lo, ih = len(bases.index_lo[k]), bases.index_hi[k]
+        c = np.asarray(coeffs[name], np.float32)
+        if c.shape != (bases.basis[k].shape[1],):
+            raise ValueError(f"region {name}: {c.shape} coefficients for {bases.basis[k].shape[1]} modes")
+        start = 3 * n_lo
+        x = bases.mean[k][start:].copy()
+        # the float16 modes straight into torch's half GEMV (float32 accumulation): casting
+        # them to float32 first costs 4x the time of the product
+        ch = torch.from_numpy(c).half()
+        for a in range(0, len(x), rows_per_chunk):
+            b = min(a + rows_per_chunk, len(x))
+            with warnings.catch_warnings():             # read-only memmap: torch only reads it
+                warnings.simplefilter("ignore", UserWarning)
+                m = torch.from_numpy(np.asarray(bases.basis[k][start + a:start + b]))
+            x[a:b] += (m @ ch).float().numpy()
+        albedo[ih] = x[:3 * len(ih)].reshape(-1, 3)
+        normal[ih] = x[3 * len(ih):].reshape(-1, 3)
+    if albedo_lo is not None:
+        albedo += residual_correction(bases, coeffs, albedo_lo, weight).reshape(-1, 3)
+    rows, cols = bases.hi_fill()
+    albedo = albedo.reshape(h, h, 3)[rows, cols]
+    normal = normal.reshape(h, h, 3)[rows, cols]
+    normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-6)
+    return albedo, normal
