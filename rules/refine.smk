@@ -23,6 +23,7 @@ rule refine_population_shard:
         seed=RM["seed"],
         resolution=RM["resolution"],
         out=lambda wc, output: str(Path(output[0]).parent.parent),
+        hifihead=HIFIHEAD,
     log:
         "logs/refine/population_shard_{shard}.log",
     # ~3 s and ~12 MB per head at 1024 px
@@ -33,7 +34,7 @@ rule refine_population_shard:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth heads --model {input:q} --n {params.n_heads} --seed {params.seed} "
+        "{params.hifihead} synth heads --model {input:q} --n {params.n_heads} --seed {params.seed} "
         "--resolution {params.resolution} --first {params.first} --count {params.n} "
         "--no-index --out {params.out:q} > {log:q} 2>&1"
 
@@ -49,6 +50,7 @@ rule refine_population_index:
         seed=RM["seed"],
         resolution=RM["resolution"],
         out=lambda wc, output: str(Path(output[0]).parent),
+        hifihead=HIFIHEAD,
     log:
         "logs/refine/population_index.log",
     threads: 1
@@ -58,7 +60,7 @@ rule refine_population_index:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth heads --model {input.model:q} --n {params.n_heads} --seed {params.seed} "
+        "{params.hifihead} synth heads --model {input.model:q} --n {params.n_heads} --seed {params.seed} "
         "--resolution {params.resolution} --out {params.out:q} > {log:q} 2>&1"
 
 
@@ -75,6 +77,7 @@ rule train_refine:
         budget_s=RM["budget_s"],
         seed=RM["seed"],
         steps=f"--steps {RM['steps']}" if RM.get("steps") else "",
+        hifihead=HIFIHEAD,
     # a cache of 32 heads' maps (float16) + the patch bank + the bases' fit
     threads: 1
     resources:
@@ -83,7 +86,7 @@ rule train_refine:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} model train-refine {params.population:q} --bases {input.bases:q} --out {output.networks:q} "
+        "{params.hifihead} model train-refine {params.population:q} --bases {input.bases:q} --out {output.networks:q} "
         "--budget-s {params.budget_s} --seed {params.seed} --threads {threads} {params.steps} --quiet > {log:q} 2>&1"
 
 
@@ -96,6 +99,7 @@ rule refine_maps:
     params:
         tile=RM.get("tile", 544),
         overlap=RM.get("overlap", 32),
+        hifihead=HIFIHEAD,
     log:
         "logs/{capture}/refine_maps.log",
     threads: 2
@@ -105,5 +109,5 @@ rule refine_maps:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} refine-maps {input.regional:q} --out {output.maps:q} --networks {input.networks:q} "
+        "{params.hifihead} refine-maps {input.regional:q} --out {output.maps:q} --networks {input.networks:q} "
         "--tile {params.tile} --overlap {params.overlap} --threads {threads} > {log:q} 2>&1"

@@ -23,6 +23,7 @@ rule texture_population_shard:
         resolution=TEX["hi"],
         first=lambda wc: int(wc.shard) * TEX["shard_size"],
         n=lambda wc: min(TEX["shard_size"], TEX["n_heads"] - int(wc.shard) * TEX["shard_size"]),
+        hifihead=HIFIHEAD,
     log:
         "logs/texture/population_shard_{shard}.log",
     # ~1 s per head at 1024 px, ~4 s at 2048 (1.4 GB peak at 2048)
@@ -33,7 +34,7 @@ rule texture_population_shard:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} synth heads --model {input:q} --n {params.n_heads} --seed {params.seed} "
+        "{params.hifihead} synth heads --model {input:q} --n {params.n_heads} --seed {params.seed} "
         "--resolution {params.resolution} --first {params.first} --count {params.n} "
         "--no-index --out {params.population:q} > {log:q} 2>&1"
 
@@ -49,6 +50,7 @@ rule texture_population_index:
         n_heads=TEX["n_heads"],
         seed=TEX["seed"],
         resolution=TEX["hi"],
+        hifihead=HIFIHEAD,
     log:
         "logs/texture/population_index.log",
     threads: 1
@@ -59,7 +61,7 @@ rule texture_population_index:
         "../envs/hifihead.yaml"
     shell:
         # every subject exists by now: this only checks them and writes the index
-        "{HIFIHEAD} synth heads --model {input.model:q} --n {params.n_heads} --seed {params.seed} "
+        "{params.hifihead} synth heads --model {input.model:q} --n {params.n_heads} --seed {params.seed} "
         "--resolution {params.resolution} --out {params.population:q} > {log:q} 2>&1"
 
 
@@ -74,6 +76,7 @@ rule texture_bases:
         lo=TEX["lo"],
         hi=TEX["hi"],
         components=TEX["components"],
+        hifihead=HIFIHEAD,
     log:
         "logs/texture/texture_bases.log",
     # streamed: one 256 MB chunk of all heads + one head's maps (1.4 GB peak for 40 heads at
@@ -85,7 +88,7 @@ rule texture_bases:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} model build-texture-bases {params.population:q} --out {output.bases:q} "
+        "{params.hifihead} model build-texture-bases {params.population:q} --out {output.bases:q} "
         "--model {input.model:q} --lo {params.lo} --hi {params.hi} --components {params.components} > {log:q} 2>&1"
 
 
@@ -99,6 +102,7 @@ rule regional_fit:
         fit=directory(f"{RESULTS}/{{capture}}/regional-fit"),
     params:
         hi=TEX["hi"],
+        hifihead=HIFIHEAD,
     log:
         f"logs/{{capture}}/regional_fit.log",
     threads: 1
@@ -108,5 +112,5 @@ rule regional_fit:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{HIFIHEAD} regional-fit {input.views:q} {input.optimize:q} --out {output.fit:q} "
+        "{params.hifihead} regional-fit {input.views:q} {input.optimize:q} --out {output.fit:q} "
         "--bases {input.bases:q} --model {input.model:q} --hi {params.hi} > {log:q} 2>&1"
