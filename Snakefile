@@ -19,23 +19,19 @@ include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
 include: "rules/optimize.smk"
 include: "rules/texture.smk"
-include: "rules/build_3dmm.smk"
-include: "rules/score.smk"
-include: "rules/report.smk"
-include: "rules/export.smk"
+include: "rules/refine.smk"
 include: "rules/head.smk"
 include: "rules/rig.smk"
-include: "rules/refine.smk"
+include: "rules/export.smk"
+include: "rules/score.smk"
+include: "rules/report.smk"
+include: "rules/build_3dmm.smk"
 
 
 rule all:
     default_target: True
     input:
         MODEL_DIR,
-        expand(rules.ingest.output.capture, capture=list(config["captures"])),
-        expand(rules.select_frames.output.views, capture=list(config["captures"])),
-        expand(rules.fit_init.output.fit, capture=list(config["captures"])),
-        expand(rules.optimize.output.fit, capture=list(config["captures"])),
+        # every capture's stage folders; the report reads them all, the export is the product
         expand(rules.report.output.report, capture=list(config["captures"])),
-        expand(rules.regional_fit.output.fit, capture=list(config["captures"])),
-        expand(rules.refine_maps.output.maps, capture=list(config["captures"])),
+        expand(rules.export.output.export, capture=list(config["captures"])),

@@ -75,7 +75,8 @@ def captures_with_truth():
 def report_inputs(wildcards):
     c = wildcards.capture
     folders = [rules.ingest.output.capture, rules.select_frames.output.views, rules.fit_init.output.fit,
-               rules.optimize.output.fit]
+               rules.optimize.output.fit, rules.regional_fit.output.fit, rules.refine_maps.output.maps,
+               rules.complete_head.output.head, rules.rig.output.rig, rules.export.output.export]
     if c in captures_with_truth():
         folders.append(rules.score_geometry.output.score)
     return [f.format(capture=c) for f in folders]

@@ -1,10 +1,9 @@
 # export: the rigged head as head.glb (glTF 2.0, morph targets), head.obj/.mtl, head.json and
-# the three.js viewer (hifihead export), from the rig folder. Not in `rule all` until the rig
-# stage lands; hair (rules/hair.smk) joins through `--hair` once it exists.
+# the three.js viewer (hifihead export), from the rig folder.
 
 rule export:
     input:
-        rig=f"{RESULTS}/{{capture}}/rig",
+        rig=rules.rig.output.rig,
         model=MODEL_DIR,
     output:
         export=directory(f"{RESULTS}/{{capture}}/export"),

@@ -36,7 +36,7 @@ rule complete_head:
     input:
         views=rules.select_frames.output.views,
         optimize=rules.optimize.output.fit,
-        maps=f"{RESULTS}/{{capture}}/refine-maps",
+        maps=rules.refine_maps.output.maps,
         model=MODEL_DIR,
         head_model=HEAD_MODEL_DIR,
     output:

@@ -1,6 +1,6 @@
 # rig: the 52 ARKit blendshapes of the completed head (hifihead rig), from ICT's expression
 # shapes. config.yaml rig.method: additive (chosen by scripts/eval_rig.py, see docs/rig.md)
-# or deformation-transfer. Not in rule all until complete_head (rules/head.smk) is included:
+# or deformation-transfer:
 #   snakemake results/demo/rig --cores 2
 
 RIG = config.get("rig") or {}
@@ -8,7 +8,7 @@ RIG = config.get("rig") or {}
 
 rule rig:
     input:
-        head=f"{RESULTS}/{{capture}}/head",
+        head=rules.complete_head.output.head,
         model=MODEL_DIR,
     output:
         rig=directory(f"{RESULTS}/{{capture}}/rig"),
