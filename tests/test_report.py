@@ -13,6 +13,8 @@ import pytest
 from hifihead import artefacts, schemas
 from hifihead.report import collect
 
+from conftest import missing_input
+
 
 def _doc(path, doc, fmt):
     """A stage document as the stage would write it (only the fields the report reads)."""
@@ -86,7 +88,7 @@ def test_page_opens_from_disk_in_chromium(tmp_path, run_cli):
     """Opened from disk (file://) in headless Chromium, every picture decodes."""
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     if browser is None:
-        pytest.skip("chromium is not installed (./run.sh setup installs it)")
+        missing_input("chromium is not installed (./run.sh setup installs it)")
     cap = _capture(tmp_path / "demo")
     assert run_cli("report", cap, "--out", cap / "report").exit_code == 0
     r = subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--virtual-time-budget=5000",
