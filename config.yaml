@@ -53,6 +53,9 @@ optimize:
     iterations: 10         # 0 switches it off
     feature_weight: 3.0    # nose, mouth and eye regions count this much
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)
+  depth_noise_reference_mm: 0.4   # views noisier than this (estimated from their depth) count reference / sigma
+  facial_hair: true        # beard/moustache pixels left out of the depth and RGB losses
+  single_view: {prior: 40.0, landmarks: 0.3, identity: 2.0, identity_every: 10}   # one view (a still)
 
 # build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
 build_3dmm:

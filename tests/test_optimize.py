@@ -53,14 +53,26 @@ def _perturb(T: np.ndarray, deg: float, mm: float, rng) -> np.ndarray:
     return out
 
 
-def make_scene(model, root: Path, groups=("front", "left", "right"), seed: int = 0, hole: bool = False):
+def make_scene(model, root: Path, groups=("front", "left", "right"), seed: int = 0, hole: bool = False,
+               smile: float = 0.0, beard_mm: float = 0.0, depth_fn=None):
     """Write root/views (views.json + images) and root/init (fit-init.json + texture.exr) of a
-    head with known identity; return (truth identity (K,), truth poses {group: (4, 4)})."""
+    head with known identity; return (truth identity (K,), truth poses {group: (4, 4)}).
+    Difficulties (the simulator's knobs): ``smile`` (mouthSmile weight of the rendered face),
+    ``beard_mm`` (a dark volume in front of the chin), ``depth_fn(depth) -> depth``."""
     rng = np.random.default_rng(seed)
     K = model.identity.shape[0]
     c_true = np.zeros(K)
     c_true[:12] = rng.normal(0, 1.0, 12)
     V = model.shape(c_true)
+    if smile > 0:
+        names = model.expression_names
+        V = V + smile * sum(model.expressions[names.index(n)] for n in ("mouthSmile_L", "mouthSmile_R"))
+    beard = None
+    if beard_mm > 0:
+        from hifihead.geometry import vertex_normals
+        from hifihead.synth.scene import add_beard, beard_weights
+        beard = beard_weights(V, model.vertex_sets["landmarks68"], np.unique(np.asarray(model.triangles)[face_triangles(model)]))
+        V = add_beard(V, vertex_normals(V, np.asarray(model.triangles)), beard, beard_mm * 1e-3)
     tris = np.asarray(model.triangles)[face_triangles(model)].astype(np.int64)
     tri_uv = np.asarray(model.uv, np.float32)[np.asarray(model.triangle_uv)[face_triangles(model)]]
     tex = _texture()
@@ -86,8 +98,15 @@ def make_scene(model, root: Path, groups=("front", "left", "right"), seed: int =
                      sh=sh)
         rgb = r.rgb[0].numpy()
         mask = r.mask[0].numpy()
+        if beard is not None:       # hair colour where the rendered surface is beard
+            vc, tt = torch.tensor(Vc[None]), torch.tensor(tris)
+            fr = D.fragments(vc, tt, intr.double(), D.rasterize(vc, tris, intr.double(), SIZE, SIZE))
+            cov = fr.scatter(D.interpolate_vertex(torch.tensor(beard[:, None]), tt, fr))[0, ..., 0].numpy()
+            rgb = rgb * (1 - cov[..., None]) + np.array([0.05, 0.035, 0.025]) * cov[..., None]
         img = np.where(mask[..., None], rgb, 0.08)
         depth = r.depth[0].numpy().astype(np.float32)
+        if depth_fn is not None:
+            depth = depth_fn(depth).astype(np.float32)
         if hole and g == "front":
             depth[SIZE // 2 - 25: SIZE // 2 + 5, SIZE // 2 - 30: SIZE // 2 + 30] = 0.0   # a big hole
         from hifihead.color import srgb_encode

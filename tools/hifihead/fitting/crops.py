@@ -59,6 +59,8 @@ class ViewCrop:
     p68: np.ndarray
     pose: np.ndarray
     box: tuple[float, float, float]
+    hair_mask: np.ndarray | None = None   # (S, S) bool facial hair (beard, moustache) found by ``facial_hair_mask``
+    hair_mask_depth: np.ndarray | None = None   # the same on the view's depth grid (depth refinement)
 
 
 def _points(lst, n: int, where: Path) -> np.ndarray:
@@ -103,6 +105,53 @@ def landmark_masks(mp: np.ndarray | None, p68: np.ndarray, size: int, eye_margin
     return photo, face
 
 
+# MediaPipe points of the lower face: nose base (2), mouth corners (61, 291), chin (152), the
+# outer lips (drawn out of the hair mask: lips are dark and red but are modelled)
+MP_LIPS_OUTER = [61, 146, 91, 181, 84, 17, 314, 405, 321, 375, 291, 409, 270, 269, 267, 0, 37, 39, 40, 185]
+MP_CHEEKS = [50, 280, 101, 330, 205, 425]       # upper cheeks: the skin reference
+
+
+def facial_hair_mask(srgb: np.ndarray, face: np.ndarray, mp: np.ndarray | None, p68: np.ndarray,
+                     darker: float = 14.0, min_fraction: float = 0.08) -> np.ndarray:
+    """(S, S) bool beard and moustache pixels of a crop: face pixels below the nose base that
+    are clearly darker than the upper-cheek skin (CIE L*, ``darker`` units below its median)
+    or darker and textured (local L* spread), outside the outer lips. srgb: (S, S, 3) in
+    [0, 1]; face: (S, S) bool face oval; mp (478, 2) / p68 (68, 2) crop points. Empty when less
+    than ``min_fraction`` of the lower face qualifies (clean-shaven faces, shading)."""
+    S = face.shape[0]
+    lab = cv2.cvtColor(np.clip(srgb, 0, 1).astype(np.float32), cv2.COLOR_RGB2Lab)
+    L = lab[..., 0]
+    if mp is not None and np.isfinite(mp[MP_CHEEKS + [2, 152]]).all():
+        nose_y = mp[2, 1]
+        ref_pts, lips = mp[MP_CHEEKS], mp[MP_LIPS_OUTER]
+    elif np.isfinite(p68[[1, 15, 31, 35, 33, 8]]).all():
+        nose_y = p68[33, 1]
+        ref_pts = (p68[[1, 15, 31, 35]] + p68[[31, 35, 1, 15]]) / 2.0   # between nose wings and cheek outline
+        lips = p68[48:60]
+    else:
+        return np.zeros((S, S), bool)
+    yy = np.arange(S)[:, None]
+    lower = face & (yy > nose_y) & ~_hull_mask(lips, S)
+    r = max(2, S // 60)
+    ref8 = np.zeros((S, S), np.uint8)
+    for x, y in ref_pts:
+        cv2.circle(ref8, (int(round(x)), int(round(y))), r, 1, -1)
+    ref = (ref8 > 0) & face
+    if lower.sum() < 50 or ref.sum() < 10:
+        return np.zeros((S, S), bool)
+    skin = float(np.median(L[ref]))
+    mu = cv2.blur(L, (5, 5))
+    spread = np.sqrt(np.maximum(cv2.blur(L * L, (5, 5)) - mu * mu, 0))
+    skin_spread = float(np.median(spread[ref]))
+    hair = lower & ((L < skin - darker) | ((L < skin - 0.5 * darker) & (spread > 2.0 * skin_spread + 1.0)))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+    hair = cv2.morphologyEx(cv2.morphologyEx(hair.astype(np.uint8), cv2.MORPH_OPEN, k), cv2.MORPH_CLOSE, k) > 0
+    hair &= lower
+    if hair.sum() < min_fraction * lower.sum():
+        return np.zeros((S, S), bool)
+    return hair
+
+
 def crop_box(points: np.ndarray, scale: float, shift_up: float = 0.0) -> tuple[float, float, float]:
     """Square box (x0, y0, side) around the finite points (N, 2): side = scale x the larger
     extent, centred on the points' box, moved up by ``shift_up`` x side (the 68 points stop
@@ -128,10 +177,10 @@ def crop_intrinsics(K: Intrinsics, box: tuple[float, float, float], size: int) -
 
 
 def load_view(views_dir: Path, view: dict, pose: np.ndarray, size: int = 300, scale: float = 1.35,
-              face_grow: float = 0.0) -> ViewCrop:
+              face_grow: float = 0.0, hair: bool = False) -> ViewCrop:
     """Read one views.json entry and crop it (see module docstring). ``face_grow``: the face
     mask (depth loss) is dilated by this fraction of the crop size (the oval's outline points
-    sit inside the jaw's silhouette)."""
+    sit inside the jaw's silhouette); ``hair``: also find facial hair (``facial_hair_mask``)."""
     where = views_dir / "views.json"
     try:
         Kc = Intrinsics.from_json(view["color_intrinsics"])
@@ -176,7 +225,15 @@ def load_view(views_dir: Path, view: dict, pose: np.ndarray, size: int = 300, sc
     r = int(round(face_grow * size))
     if r > 0:
         face = cv2.dilate(face.astype(np.uint8), cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))) > 0
+    # facial hair over the grown oval (a beard reaches past the jaw outline); on the depth grid
+    # grown by two pixels more, as the refinement's fused depth keeps the chin's edges
+    hair_mask = facial_hair_mask(srgb, face, mp_c, p68_c) if hair else None
+    hair_depth = None
+    if hair_mask is not None and hair_mask.any():     # crop -> depth grid (Md maps depth px to crop px inverted)
+        hair_depth = cv2.warpAffine(hair_mask.astype(np.uint8), Md, (Kd.width, Kd.height), flags=cv2.INTER_NEAREST)
+        hair_depth = cv2.dilate(hair_depth, np.ones((5, 5), np.uint8)) > 0
     return ViewCrop(group=str(view["group"]), frame=int(view["frame"]), size=size,
                     intrinsics=crop_intrinsics(Kc, box, size), rgb=srgb_decode(srgb), srgb=srgb,
                     depth=d, photo_mask=photo, face_mask=face, mp=mp_c, p68=p68_c,
-                    pose=np.asarray(pose, np.float64).reshape(4, 4), box=box)
+                    pose=np.asarray(pose, np.float64).reshape(4, 4), box=box, hair_mask=hair_mask,
+                    hair_mask_depth=hair_depth)

@@ -76,9 +76,10 @@ def _target(V: np.ndarray, F: np.ndarray, counts: list[dict], order: list[int], 
 
 
 def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
-           identity: np.ndarray, s: Refine) -> RefineResult:
+           identity: np.ndarray, s: Refine, drop: list[np.ndarray | None] | None = None) -> RefineResult:
     """Refine ``identity`` (K,) and the views' ``poses`` (B, 4, 4 model -> camera; ``views``
-    are their views.json entries, ``front`` the reference) on the views' depth."""
+    are their views.json entries, ``front`` the reference) on the views' depth, less the
+    pixels of ``drop`` (per view None or an (H, W) bool mask on its depth grid: facial hair)."""
     poses = np.asarray(poses, np.float64)
     k = len(identity)
     region, rtris = submesh(model.triangles, np.asarray(model.vertex_sets[SF.FACE_REGION]), model.n_vertices)
@@ -87,7 +88,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     T_front = poses[front]
     placed = rigid.apply(T_front, mu + np.tensordot(np.asarray(identity, np.float64), basis, axes=1))
     to_front = [T_front @ np.linalg.inv(T) for T in poses]
-    V, F, counts = DS.fused_depth(views_dir, views, to_front, Surface(placed, rtris), s.crop_mm * 1e-3)
+    V, F, counts = DS.fused_depth(views_dir, views, to_front, Surface(placed, rtris), s.crop_mm * 1e-3,
+                                  drop=drop)
     order = [front] + [b for b in range(len(views)) if b != front]
     target = _target(V, F, counts, order, s.voxel_mm * 1e-3)
     res = SF.fit(mu, basis, rtris, target, T_front, identity, iterations=s.iterations, sigma_m=s.sigma_mm * 1e-3,

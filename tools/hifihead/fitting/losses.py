@@ -17,7 +17,7 @@ def photometric(rendered: torch.Tensor, observed: torch.Tensor, weight: torch.Te
 
 
 def truncated_depth(rendered_m: torch.Tensor, observed_m: torch.Tensor, weight: torch.Tensor,
-                    clip_mm2: torch.Tensor, norm: str = "l2") -> torch.Tensor:
+                    clip_mm2: torch.Tensor, norm: str = "l2", scale: torch.Tensor | None = None) -> torch.Tensor:
     """Truncated depth error: mean over valid pixels of min((dz in mm)^2, clip) (``l2``, the
     paper's), or of min(sqrt(dz^2 + 0.1^2), sqrt(clip)) (``l1``: a smooth |dz| in mm, which
     lets a little unrepresentable surface detail pull the fit less than squares do).
@@ -25,11 +25,14 @@ def truncated_depth(rendered_m: torch.Tensor, observed_m: torch.Tensor, weight: 
     rendered_m, observed_m: (M,) metres; weight: (M,) 0 where the input has no depth or the
     pixel is outside the face; clip_mm2: (M,) per-pixel (per-view) clip. Beyond the clip a
     pixel contributes a constant (no gradient): holes, hair and background do not pull.
+    scale: (M,) per-pixel (per-view) MAP factor of the estimated depth noise (None: 1); the
+    mean is still over ``weight``, so a noisy view counts less, not its pixels more.
     """
     e = ((rendered_m - observed_m) * 1e3).square()
     if norm == "l1":
         e, clip_mm2 = (e + 0.01).sqrt(), clip_mm2.sqrt()
-    return (torch.minimum(e, clip_mm2) * weight).sum() / weight.sum().clamp_min(1.0)
+    w = weight if scale is None else weight * scale
+    return (torch.minimum(e, clip_mm2) * w).sum() / weight.sum().clamp_min(1.0)
 
 
 def landmarks(projected: torch.Tensor, detected: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:

@@ -29,6 +29,7 @@ from the camera are switched off for that view.
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass
@@ -45,6 +46,7 @@ from . import crops as C
 from . import depth_refine
 from . import landmarks as LM
 from . import losses as Lo
+from . import quality as Q
 from .settings import Settings
 
 FORMAT = "hifihead.optimize/1"
@@ -124,6 +126,8 @@ class Problem:
     R0: torch.Tensor              # (B, 3, 3)
     t0: torch.Tensor              # (B, 3)
     rays: torch.Tensor            # (B*S*S, 3) pixel rays of the crops
+    depth_scale: torch.Tensor | None = None   # (B*S*S,) MAP factor of each view's depth noise
+    depth_quality: list[Q.DepthQuality] | None = None
 
 
 def _landmark_model_points(model: package.MorphableModel, s: Settings):
@@ -200,6 +204,9 @@ def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, d
     poses = np.stack([v.pose for v in views])
     R0, t0 = poses[:, :3, :3], poses[:, :3, 3]
     centre_model = model.mean[face_v].mean(0)
+    no_hair = [np.ones((S, S), bool) if v.hair_mask is None else ~v.hair_mask for v in views]
+    dq = [Q.depth_quality(v.depth, v.face_mask & keep, float(v.intrinsics[0])) for v, keep in zip(views, no_hair)]
+    scale = [np.full((S, S), Q.depth_weight(q.sigma_mm, s.depth_noise_reference_mm, s.depth_norm)) for q in dq]
     return Problem(
         views=views, size=S, sub=sub, mean=mean, basis=basis, expr=expr,
         tris=torch.tensor(remap[tris_full], dtype=torch.long, device=device),
@@ -213,12 +220,13 @@ def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, d
         intr=torch.tensor(np.stack([v.intrinsics for v in views]), **f32),
         obs_rgb=flat([v.rgb for v in views]),
         obs_depth=flat([v.depth for v in views])[:, 0],
-        w_photo=flat([v.photo_mask for v in views])[:, 0],
-        w_depth=flat([(v.depth > 0) & v.face_mask for v in views])[:, 0],
+        w_photo=flat([v.photo_mask & keep for v, keep in zip(views, no_hair)])[:, 0],
+        w_depth=flat([(v.depth > 0) & v.face_mask & keep for v, keep in zip(views, no_hair)])[:, 0],
         clip=flat(clip)[:, 0],
         centre=torch.tensor(np.einsum("bij,j->bi", R0, centre_model) + t0, **f32),
         R0=torch.tensor(R0, **f32), t0=torch.tensor(t0, **f32),
-        rays=D.pixel_rays(torch.tensor(np.stack([v.intrinsics for v in views]), **f32), S, S))
+        rays=D.pixel_rays(torch.tensor(np.stack([v.intrinsics for v in views]), **f32), S, S),
+        depth_scale=flat(scale)[:, 0], depth_quality=dq)
 
 
 # --- parameters ------------------------------------------------------------------------------
@@ -326,7 +334,8 @@ def refresh(pb: Problem, Vc: torch.Tensor, s: Settings) -> tuple[Contour, torch.
 
 class IdentityTerm:
     """SFace (or another registered network) on the front view: the input's embedding once,
-    the render composited over the input on demand."""
+    the render composited over the input on demand. Facial hair (``ViewCrop.hair_mask``) stays
+    the input's in the composite: it stands in front of the skin the model renders."""
 
     def __init__(self, view: C.ViewCrop, name: str, device: torch.device):
         from ..identity import align, load_network
@@ -339,6 +348,8 @@ class IdentityTerm:
         # the network runs where its weights are (CPU); renders travel there and back
         self.device = device
         self.image = torch.tensor(view.srgb, dtype=torch.float32, device=device).permute(2, 0, 1)[None]
+        hair = np.zeros(view.srgb.shape[:2], bool) if view.hair_mask is None else view.hair_mask
+        self.skin = torch.tensor(~hair, dtype=torch.float32, device=device)
         with torch.no_grad():
             self.target = self._embed(align.warp(self.image, self.M, self.size))
 
@@ -354,7 +365,7 @@ class IdentityTerm:
 
     def embed_render(self, rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """rgb (S, S, 3) linear render, mask (S, S) -> (1, D) embedding of the composite."""
-        m = mask.to(rgb.dtype)[None, None]
+        m = (mask.to(rgb.dtype) * self.skin.to(rgb.dtype))[None, None]
         comp = srgb_encode(rgb).permute(2, 0, 1)[None] * m + self.image * (1 - m)
         return self._embed(self.align.warp(comp, self.M, self.size))
 
@@ -379,6 +390,8 @@ class Result:
     identity_cosine: dict[str, float | None]
     notes: list[str]
     refine: dict | None = None           # depth refinement diagnostics (None: not run)
+    projected_init: np.ndarray | None = None   # (B, L, 2) crop px of the model landmarks at fit-init's parameters
+    lm_weight_init: np.ndarray | None = None   # (B, L)
 
 
 def _albedo_map(alb_mean, alb_basis, p: Params) -> torch.Tensor | None:
@@ -418,7 +431,7 @@ def _losses(pb: Problem, p: Params, s: Settings, texture, contour: Contour, lm_w
                 r = D.Render(frags.scatter(col), frags.scatter(frags.depth[:, None])[..., 0], frags.mask(), frags)
         if W.depth > 0 or need_render:
             terms["depth"] = Lo.truncated_depth(frags.depth, pb.obs_depth[flat], pb.w_depth[flat], pb.clip[flat],
-                                                s.depth_norm)
+                                                s.depth_norm, None if pb.depth_scale is None else pb.depth_scale[flat])
     # landmarks (fixed + contour), in 300-px crop units
     X = (Vc[:, pb.lm_idx] * pb.lm_bary[None, ..., None]).sum(2)
     proj = project(X, pb.intr) * (300.0 / pb.size)
@@ -484,6 +497,8 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
         do_id = ident is not None and (it == 0 or last or (use_id and it % s.identity_every == 0))
         terms, r, _ = _losses(pb, p, s, texture, contour, lm_w, vis, need_render=do_id or last, timers=timers)
         proj = terms.pop("_proj")
+        if it == 0:
+            proj0, lm_w0 = proj.cpu().numpy() * (pb.size / 300.0), lm_w.cpu().numpy()
         if do_id:
             ti = timers.start()
             rgb = r.rgb[front]
@@ -538,7 +553,7 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
     if not use_id and W.identity > 0:
         notes.append("identity loss requested but no identity network is available: term skipped")
     return Result(p, pose_matrices(pb, p), history, dict(timers), final, renders, projected.cpu().numpy() * (pb.size / 300.0),
-                  lm_w.cpu().numpy(), cos, notes, refine_info)
+                  lm_w.cpu().numpy(), cos, notes, refine_info, proj0, lm_w0)
 
 
 # --- the stage ---------------------------------------------------------------------------------
@@ -572,9 +587,32 @@ def load_inputs(views_dir: Path, init_dir: Path, s: Settings) -> tuple[dict, dic
     if not chosen:
         raise InputError(views_dir / "views.json", f"no usable view (requested {s.views or 'all'}; "
                          f"fit-init has {sorted(poses)})")
-    crops = [C.load_view(views_dir, v, T, size=s.crop_size, scale=s.crop_scale, face_grow=s.depth_mask_grow)
-             for v, T in chosen]
+    crops = [C.load_view(views_dir, v, T, size=s.crop_size, scale=s.crop_scale, face_grow=s.depth_mask_grow,
+                         hair=s.facial_hair) for v, T in chosen]
+    notes += [f"view {c.group}: {int(c.hair_mask.sum())} facial-hair pixels left out of the depth and RGB losses"
+              for c in crops if c.hair_mask is not None and c.hair_mask.any()]
     return vdoc, idoc, crops, notes
+
+
+def single_view_settings(s: Settings, n_views: int) -> tuple[Settings, list[str]]:
+    """With one view (a still) nothing constrains the shape but that view's depth: switch
+    expression absorption on (``single_view.expressions``, unless expressions are set), multiply
+    the shape prior (shape_reg and the refinement's sigma^2) by ``single_view.prior`` and give
+    landmarks and identity their single-view weights."""
+    if n_views != 1:
+        return s, []
+    s = copy.deepcopy(s)
+    sv = s.single_view
+    notes = []
+    if not s.expressions and sv.expressions:
+        s.expressions = list(sv.expressions)
+        notes.append(f"one view: expressions {', '.join(s.expressions)} absorb a slight expression")
+    s.weights.shape_reg *= sv.prior
+    s.refine.sigma_mm *= math.sqrt(sv.prior)
+    s.weights.landmarks, s.weights.identity, s.identity_every = sv.landmarks, sv.identity, sv.identity_every
+    notes.append(f"one view: shape prior x {sv.prior:g}, landmark weight {sv.landmarks:g}, identity weight "
+                 f"{sv.identity:g} every {sv.identity_every} steps")
+    return s, notes
 
 
 def _fit_vector(values, n: int) -> np.ndarray:
@@ -598,6 +636,8 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
     except ValueError as e:
         raise InputError(Path("settings: device"), str(e)) from None
     vdoc, idoc, views, notes = load_inputs(Path(views_dir), Path(init_dir), s)
+    s, single_notes = single_view_settings(s, len(views))
+    notes += single_notes
     model = package.load(model_dir)
     basis = idoc["shape"].get("basis")
     if basis and basis != model.manifest.get("name"):
@@ -655,9 +695,15 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
             entries = [used[v.group] for v in views]
             front_i = next((i for i, v in enumerate(views) if v.group == "front"), 0)
 
+            # MAP: the prior's weight sigma^2 grows with the front view's estimated depth noise
+            q = pb.depth_quality[front_i].sigma_mm
+            rs = copy.deepcopy(s.refine)
+            rs.sigma_mm *= max(1.0, q / s.depth_noise_reference_mm) if math.isfinite(q) else 1.0
+
             def refine_fn(c, T):
                 try:
-                    r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c, s.refine)
+                    r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c, rs,
+                                            drop=[v.hair_mask_depth for v in views])
                 except InputError as e:         # e.g. depth almost all holes: keep Adam's result
                     notes.append(f"depth refinement skipped: {e}")
                     return c, T, None

@@ -92,6 +92,46 @@ def plot_losses(history: dict[str, list[float]], path: Path, panel: tuple[int, i
     artefacts.write_image(path, img)
 
 
+def _as68(projected: np.ndarray | None, n_views: int) -> np.ndarray:
+    """(B, 68, 2) crop px of the Multi-PIE points from the landmark rows of ``optimize.setup``
+    (rows 0-50 are points 17-67; the jaw 0-16 is matched dynamically and left NaN)."""
+    out = np.full((n_views, 68, 2), np.nan)
+    if projected is not None:
+        out[:, 17:68] = projected[:, :51]
+    return out
+
+
+def quality(pb, res, ident: np.ndarray, init_ident, s) -> dict:
+    """The ground-truth-free measures of ``fitting.quality`` for optimize.json: inner-landmark
+    reprojection error of the final fit and of fit-init's parameters, the identity coefficients'
+    size in sd, each view's depth quality and the MAP depth weight it got."""
+    from . import quality as Q
+    from .optimize import _fit_vector
+
+    B = len(pb.views)
+    det = np.stack([v.p68 for v in pb.views])
+    px = np.array([v.box[2] / v.size for v in pb.views])
+    use = np.zeros((B, 68), bool)
+    use[:, 17:68] = res.lm_weight[:, :51] > 0
+    use0 = use.copy()
+    if res.lm_weight_init is not None:
+        use0[:, 17:68] = res.lm_weight_init[:, :51] > 0
+    both = use & use0
+    depth = []
+    for v, q in zip(pb.views, pb.depth_quality or []):
+        depth.append({"group": v.group, **q.to_dict(),
+                      "depth_weight": Q.depth_weight(q.sigma_mm, s.depth_noise_reference_mm, s.depth_norm),
+                      "facial_hair_pixels": 0 if v.hair_mask is None else int(v.hair_mask.sum())})
+    return {
+        "landmarks_inner": {"final": Q.landmark_error(_as68(res.projected, B), det, both, px),
+                            "fit_init": Q.landmark_error(_as68(res.projected_init, B), det, both, px)},
+        "identity_cosine": res.identity_cosine,
+        "identity": Q.coefficient_stats(ident),
+        "identity_fit_init": Q.coefficient_stats(_fit_vector(init_ident, len(ident))),
+        "depth": depth,
+    }
+
+
 def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_dir, vdoc, idoc, model, alb, pb, res,
           s, t0: float) -> dict:
     p = res.params
@@ -156,6 +196,7 @@ def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_di
             "sh_layout": "per view 27 values: 9 irradiance-basis coefficients (H_0 = 1 is unit ambient) for R, then G, then B",
             "final_losses": {k: _finite(v) for k, v in res.final.items()},
             "identity_cosine": res.identity_cosine,
+            "quality": quality(pb, res, ident, idoc["shape"]["identity"], s),
             "refine": res.refine,
             "timings": res.timings,
             "notes": res.notes,

@@ -43,6 +43,20 @@ class Refine:
 
 
 @dataclass
+class SingleView:
+    """What changes when only one view exists (a Portrait still): nothing but that view's noisy
+    depth constrains the shape, so the prior and the landmarks count more and a slight
+    expression is absorbed (``fitting.optimize.single_view_settings``). Tuned on the real
+    TrueDepth portrait (docs/real-captures.md)."""
+
+    expressions: list[str] = field(default_factory=lambda: ["jawOpen", "mouthSmile_L", "mouthSmile_R"])
+    prior: float = 40.0                  # shape prior (shape_reg, refine sigma^2) x this
+    landmarks: float = 0.3               # landmark weight (multiview default 0.02)
+    identity: float = 2.0                # identity weight (multiview default 0.5)
+    identity_every: int = 10
+
+
+@dataclass
 class Settings:
     iterations: int = 150
     lr: float = 0.05                     # Adam, coefficients (paper)
@@ -78,6 +92,12 @@ class Settings:
     shape_components: int | None = None  # None = all of the package's modes
     albedo_components: int | None = None
     albedo_resolution: int = 256         # albedo map size during the optimisation
+    depth_noise_reference_mm: float = 0.4   # MAP weighting: a view whose estimated depth sigma
+                                         # (fitting.quality) exceeds this gets its depth term scaled by
+                                         # reference / sigma, and the refinement's prior by sigma / reference
+                                         # (the weights were tuned on depth of 0.27-0.36 mm)
+    facial_hair: bool = True             # beard/moustache pixels left out of the depth and RGB losses
+    single_view: SingleView = field(default_factory=lambda: SingleView())
     device: str = "auto"                 # auto | cpu | cuda
     threads: int = 1                     # torch CPU threads (0 = torch's default; on a shared 2-core
                                          # machine 2 OpenMP threads ran 2-5x slower than 1)
@@ -122,7 +142,7 @@ def _apply(obj: Any, data: dict, prefix: str = "") -> None:
             if not isinstance(v, dict):
                 raise ValueError(f"{key}: expected a mapping")
             _apply(cur, v, key + ".")
-        elif k == "views" or k == "expressions":
+        elif k in ("views", "expressions"):
             if v is None and k == "views":
                 setattr(obj, k, None)
             elif isinstance(v, str):
@@ -182,6 +202,9 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
         raise ValueError("refine: iterations, tolerance, reverse_weight, sigma_mm >= 0; the other values > 0")
     if s.depth_norm not in ("l1", "l2"):
         raise ValueError(f"depth_norm: expected l1 or l2, got {s.depth_norm!r}")
+    sv = s.single_view
+    if s.depth_noise_reference_mm <= 0 or sv.prior <= 0 or sv.landmarks < 0 or sv.identity < 0 or sv.identity_every < 1:
+        raise ValueError("depth_noise_reference_mm, single_view.prior > 0; single_view weights >= 0; identity_every >= 1")
     if s.device not in ("auto", "cpu", "cuda"):
         raise ValueError(f"device: expected auto, cpu or cuda, got {s.device!r}")
     return s

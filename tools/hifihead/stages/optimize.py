@@ -63,7 +63,10 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
       optimize.json        settings, identity/albedo coefficients, per-view 4x4 poses
                            (model -> upright camera, row-major) and 27 SH values, the
                            reference frame, final losses, SFace cosine input vs render,
-                           refinement diagnostics, timings, notes (schema
+                           refinement diagnostics, quality measures without ground
+                           truth (inner-landmark error vs fit-init's, coefficient
+                           size in sd, per-view depth noise and its MAP weight),
+                           timings, notes (schema
                            data_schema/optimize.v1.schema.json)
       mesh.ply             fitted neutral face, model coordinates, metres
       mesh_front.ply/.json the same in the front view's upright camera (score geometry)
@@ -109,5 +112,12 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     depth = "n/a" if fl.get("depth") is None else f"{fl['depth']:.3g} {unit}"
     click.echo(f"wrote {out / 'optimize.json'}: {len(doc['views_used'])} views, depth loss {depth}, "
                f"identity cosine {cos_s}; {doc['timings']['total_s']:.1f} s")
+    q = doc["quality"]
+    lf, li = q["landmarks_inner"]["final"], q["landmarks_inner"]["fit_init"]
+    if lf["px"] is not None:
+        click.echo(f"quality: inner landmarks {lf['px']:.2f} px ({lf['iod_pct']:.2f} % of the eye distance; fit-init "
+                   f"{li['px']:.2f} px, {li['iod_pct']:.2f} %), identity |c| {q['identity']['norm_sd']:.2f} sd, max "
+                   f"{q['identity']['max_abs_sd']:.2f} sd; depth sigma "
+                   + ", ".join(f"{d['group']} {d['sigma_mm']:.2f} mm (weight {d['depth_weight']:.2f})" for d in q["depth"]))
     for n in doc.get("notes", []):
         click.echo(f"note: {n}", err=True)

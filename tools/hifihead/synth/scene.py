@@ -195,3 +195,26 @@ def head_from_obj(head_obj: Path, extra_objs: list[Path], units: str | None,
                    vertex_colors=np.zeros((len(vertices), 3), np.float32),
                    landmarks68=landmarks68, face_vertices=np.asarray(face_vertices)[np.asarray(face_vertices) < n_head],
                    kind="external", source=str(head_obj), topology="external")
+
+
+def beard_weights(vertices: np.ndarray, landmarks68: np.ndarray, face_vertices: np.ndarray,
+                  soft_m: float = 0.006) -> np.ndarray:
+    """(N,) beard coverage in [0, 1] of head vertices (model frame: y up, z out of the face):
+    face vertices below the mouth corners and in front of the jaw corners, fading in over
+    ``soft_m`` below the corners and towards the sides (landmarks68: (68,) vertex ids)."""
+    V = np.asarray(vertices, np.float64)
+    lm = V[np.asarray(landmarks68)]
+    mouth_y = lm[[48, 54], 1].mean()
+    half = 0.5 * abs(lm[12, 0] - lm[4, 0])               # half the jaw width at the mouth corners
+    w = np.clip((mouth_y - V[:, 1]) / soft_m, 0, 1)
+    w *= np.clip((half - np.abs(V[:, 0] - lm[8, 0])) / soft_m, 0, 1)
+    w *= V[:, 2] > lm[[4, 12], 2].mean()
+    out = np.zeros(len(V))
+    out[face_vertices] = w[face_vertices]
+    return out
+
+
+def add_beard(vertices: np.ndarray, normals: np.ndarray, weights: np.ndarray, thickness_m: float) -> np.ndarray:
+    """Vertices (N, 3) pushed out along their unit normals (N, 3) by ``thickness_m`` x weights (N,):
+    the volume a beard puts in front of the chin (the depth sensor sees hair, not skin)."""
+    return vertices + normals * (thickness_m * weights)[:, None]

@@ -35,6 +35,9 @@ class DepthSensor:
     silhouette_jump_m: float = 0.03  # depth discontinuity that counts as a silhouette
     flying_fraction: float = 0.3   # share of silhouette pixels that get in-between depths
     max_range_m: float = 1.2       # beyond this the sensor returns nothing
+    portrait_step_m: float = 0.0   # > 0: Portrait-photo style depth, terraces of this step (iPhone
+                                   # stills: ~1.1 mm at 0.45 m) then smoothed (``portrait_depth``)
+    portrait_smooth_px: float = 1.5
 
 
 def motion_blur(img: np.ndarray, length_px: float, angle_deg: float) -> np.ndarray:
@@ -93,4 +96,18 @@ def degrade_depth(depth: np.ndarray, normal_cos: np.ndarray, sensor: DepthSensor
     with np.errstate(divide="ignore"):
         z = np.where(disp > 0, 1.0 / disp, 0)
     z[~valid | holes | (z > sensor.max_range_m)] = 0
+    if sensor.portrait_step_m > 0:
+        z = portrait_depth(z, sensor.portrait_step_m, sensor.portrait_smooth_px)
     return z.astype(np.float32)
+
+
+def portrait_depth(depth: np.ndarray, step_m: float, smooth_px: float) -> np.ndarray:
+    """Depth (H, W) metres (0 = none) as a Portrait photo stores it: quantised into terraces of
+    ``step_m`` (coarsely coded disparity) and smoothed by a Gaussian of ``smooth_px`` over the
+    valid pixels (the phone's filtering), which leaves banding and ridges, not white noise."""
+    valid = depth > 0
+    z = np.where(valid, np.round(depth / step_m) * step_m, 0).astype(np.float32)
+    if smooth_px > 0:
+        w = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), smooth_px)
+        z = cv2.GaussianBlur(z, (0, 0), smooth_px) / np.maximum(w, 1e-6)
+    return np.where(valid, z, 0).astype(np.float32)

@@ -27,7 +27,7 @@ from ..geometry import vertex_normals
 from ..render.raycast import camera_rays, interpolate, pixel_rays, raycast
 from . import sensor as sensors
 from . import trajectory
-from .scene import SimHead
+from .scene import SimHead, add_beard, beard_weights
 
 TRUTH_FORMAT = "hifihead.capture-truth/1"
 
@@ -47,6 +47,8 @@ class SimConfig:
     torso: bool = True
     background_m: float = 1.6          # distance of the wall behind the person
     seed: int = 0
+    beard_mm: float = 0.0              # > 0: a beard volume this thick in front of the chin (dark)
+    smile: float = 0.0                 # > 0: a slight smile (mouthSmile weight) in every frame
 
 
 def sh_basis(n: np.ndarray) -> np.ndarray:
@@ -178,7 +180,7 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
     rng = np.random.default_rng([cfg.seed, 1, i])
     K = cfg.intrinsics
     a = plan.angles
-    weights = {k: float(v[i]) for k, v in plan.events.items()}
+    weights = _with_smile({k: float(v[i]) for k, v in plan.events.items()}, cfg.smile)
     if any(weights.values()):
         verts = head.shape(weights)
         normals_model = vertex_normals(verts, head.triangles)
@@ -186,6 +188,11 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
         verts, normals_model = head.vertices, plan.rest_normals
     T = trajectory.model_to_camera(a["yaw"][i], a["pitch"][i], a["roll"][i], a["distance"][i],
                                    plan.pivot, plan.face_point)
+    beard = None
+    if cfg.beard_mm > 0 and head.landmarks68 is not None:
+        beard = beard_weights(verts, head.landmarks68, head.face_vertices)
+        verts = add_beard(verts, normals_model, beard, cfg.beard_mm * 1e-3)
+        normals_model = vertex_normals(verts, head.triangles)
     v_cam = verts @ T[:3, :3].T + T[:3, 3]
     n_cam = (normals_model @ T[:3, :3].T).astype(np.float32)
     n_head = len(head.triangles)
@@ -202,6 +209,8 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
     normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
     albedo = np.empty((len(pix), 3), np.float32)
     albedo[on_head] = _head_albedo(head, tri[on_head], bary[on_head])
+    if beard is not None:
+        albedo[on_head] = _beard_albedo(albedo[on_head], interpolate(tri[on_head], bary[on_head], beard[head.triangles][..., None])[:, 0])
     albedo[~on_head] = plan.torso_color
     radiance = plan.background.copy()
     radiance[pix] = _shade(albedo, normals, plan.rays[pix], plan.light, cfg)
@@ -225,6 +234,20 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
         "eyes_closed": eyes_closed, "mouth_open": weights.get("jawOpen", 0.0) > 0.25,
         "expression": {k: round(v, 4) for k, v in weights.items() if v > 0},
     }
+
+
+def _with_smile(weights: dict[str, float], smile: float) -> dict[str, float]:
+    """Expression weights with mouthSmile raised to at least ``smile`` (0: unchanged)."""
+    if smile <= 0:
+        return weights
+    return {**weights, "mouthSmile": max(smile, weights.get("mouthSmile", 0.0))}
+
+
+def _beard_albedo(albedo: np.ndarray, coverage: np.ndarray) -> np.ndarray:
+    """Skin albedo (M, 3) blended towards dark brown hair by coverage (M,)."""
+    hair = np.array([0.05, 0.035, 0.025], np.float32)
+    c = np.clip(coverage, 0, 1)[:, None].astype(np.float32)
+    return albedo * (1 - c) + hair * c
 
 
 def _eyes_covered(head: SimHead, T: np.ndarray, K: Intrinsics, seen: np.ndarray, plan: _Plan,

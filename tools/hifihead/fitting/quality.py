@@ -1,0 +1,171 @@
+"""Quality measures that need no ground truth: how good a view's depth is, and how well a fit
+explains its inputs.
+
+Depth quality (``depth_quality``), per view, from the depth itself:
+
+- noise: a plane is fitted by least squares to the valid depth in a (2r+1)^2 window (r about
+  2 mm on the face) around every face pixel (moments by box filters, so no loop over pixels); the robust spread
+  (1.4826 x median absolute residual at the window centre, corrected for the centre's own
+  leverage in the fit) is the noise level: sensor noise, banding and ridges, plus what face
+  curvature leaves over the window (~0.1 mm on the demo capture's crops).
+- quantisation: raw disparity-coded depth (iPhone Portrait) takes few distinct values, so most
+  steps between neighbouring pixels are exactly 0 and the rest are multiples of one step; the
+  step is the lower mode of the non-zero steps when zero steps dominate (filtered depth shows
+  no such histogram and reports 0).
+- sigma = sqrt(noise^2 + step^2 / 12): the per-sample standard deviation the MAP weighting of
+  the depth uses (``depth_weight``).
+
+Fit quality (``landmark_error``, ``coefficient_stats``): inner-landmark reprojection error in
+pixels and in % of the inter-ocular distance, and the size of the identity coefficients in
+standard deviations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+INNER_68 = np.arange(27, 68)      # nose, eyes, mouth of the Multi-PIE 68 (no jaw, no brows)
+OUTER_EYE_CORNERS = (36, 45)
+
+
+@dataclass
+class DepthQuality:
+    noise_mm: float          # robust spread of the residuals to local plane fits
+    step_mm: float           # quantisation step found in the step histogram (0: none found)
+    zero_step_fraction: float
+    sigma_mm: float          # sqrt(noise^2 + step^2 / 12)
+    pixels: int              # face pixels the estimate used
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _box(x: np.ndarray, r: int) -> np.ndarray:
+    return cv2.boxFilter(x, -1, (2 * r + 1, 2 * r + 1), normalize=False, borderType=cv2.BORDER_CONSTANT)
+
+
+def plane_residuals(depth_mm: np.ndarray, valid: np.ndarray, radius: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """Residual of each pixel to the least-squares plane z = a + b du + c dv over the valid
+    pixels of its (2r+1)^2 window. depth_mm: (H, W); valid: (H, W) bool. Returns (residual (H, W),
+    leverage-corrected ok mask (H, W): pixels whose window had enough valid neighbours)."""
+    w = valid.astype(np.float64)
+    z = np.where(valid, depth_mm, 0.0).astype(np.float64)
+    H, W = z.shape
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    # window moments about the window's centre pixel: sum over q of w (u_q - u_p)^i ... expand
+    m = {}
+    for name, f in (("1", w), ("u", w * u), ("v", w * v), ("uu", w * u * u), ("vv", w * v * v), ("uv", w * u * v),
+                    ("z", w * z), ("uz", w * u * z), ("vz", w * v * z)):
+        m[name] = _box(f, radius)
+    n = m["1"]
+    su, sv = m["u"] - n * u, m["v"] - n * v
+    suu = m["uu"] - 2 * u * m["u"] + n * u * u
+    svv = m["vv"] - 2 * v * m["v"] + n * v * v
+    suv = m["uv"] - u * m["v"] - v * m["u"] + n * u * v
+    suz = m["uz"] - u * m["z"]
+    svz = m["vz"] - v * m["z"]
+    A = np.stack([np.stack([n, su, sv], -1), np.stack([su, suu, suv], -1), np.stack([sv, suv, svv], -1)], -2)
+    b = np.stack([m["z"], suz, svz], -1)
+    ok = valid & (n >= 0.6 * (2 * radius + 1) ** 2)
+    res = np.zeros_like(z)
+    if ok.any():
+        coef = np.linalg.solve(A[ok] + 1e-9 * np.eye(3), b[ok][..., None])[..., 0]
+        # centre's leverage (e0^T A^-1 e0) shrinks its residual by (1 - h)
+        h = np.linalg.inv(A[ok] + 1e-9 * np.eye(3))[:, 0, 0]
+        res[ok] = (z[ok] - coef[:, 0]) / np.sqrt(np.clip(1.0 - h, 0.05, 1.0))
+    return res, ok
+
+
+def quantisation_step(depth_mm: np.ndarray, valid: np.ndarray, max_step_mm: float = 5.0) -> tuple[float, float]:
+    """(step mm, fraction of exactly-zero steps) from the steps between valid neighbours
+    (horizontal and vertical) below ``max_step_mm`` (edges left out)."""
+    steps = []
+    for axis in (0, 1):
+        d = np.abs(np.diff(depth_mm, axis=axis))
+        both = np.logical_and(np.take(valid, range(1, valid.shape[axis]), axis), np.take(valid, range(valid.shape[axis] - 1), axis))
+        steps.append(d[both])
+    s = np.concatenate(steps)
+    s = s[s < max_step_mm]
+    if len(s) < 100:
+        return 0.0, 0.0
+    zero = s < 1e-3
+    f0 = float(zero.mean())
+    if f0 < 0.3 or zero.all():
+        return 0.0, f0
+    nz = np.sort(s[~zero])
+    # the lowest mode: the median of the non-zero steps below 1.5 x their 10th percentile
+    low = nz[nz <= 1.5 * nz[int(0.1 * (len(nz) - 1))]]
+    return float(np.median(low)), f0
+
+
+def depth_quality(depth_m: np.ndarray, mask: np.ndarray, focal_px: float | None = None,
+                  window_mm: float = 2.0) -> DepthQuality:
+    """Noise and quantisation of one view's depth (metres, 0 = none) over ``mask`` (H, W).
+    The plane-fit window's radius is ``window_mm`` on the face (from ``focal_px`` and the
+    median depth; 3 pixels without a focal length), so face curvature weighs the same at any
+    resolution."""
+    valid = (depth_m > 0) & np.isfinite(depth_m)
+    zmm = np.where(valid, depth_m, 0.0) * 1e3
+    radius = 3
+    if focal_px and (valid & mask).any():
+        pixel_mm = float(np.median(zmm[valid & mask])) / focal_px
+        radius = int(np.clip(round(window_mm / pixel_mm), 1, 4))
+    res, ok = plane_residuals(zmm, valid, radius)
+    use = ok & mask
+    if use.sum() < 50:
+        return DepthQuality(float("nan"), 0.0, 0.0, float("nan"), int(use.sum()))
+    r = res[use]
+    r = r[np.abs(r) < 10.0]                      # edges and flying pixels are not noise
+    noise = float(1.4826 * np.median(np.abs(r - np.median(r))))
+    step, f0 = quantisation_step(zmm, valid & mask)
+    return DepthQuality(noise, step, f0, float(np.hypot(noise, step / np.sqrt(12.0))), int(use.sum()))
+
+
+def depth_weight(sigma_mm: float, reference_mm: float, norm: str) -> float:
+    """MAP scale of the depth term for a view of noise ``sigma_mm``: the negative log-likelihood
+    is |r| / b (Laplace, ``l1``) or r^2 / (2 sigma^2) (``l2``), so against a view of the
+    reference noise the weight goes as reference / sigma (squared for l2). Capped at 1: depth
+    cleaner than the reference does not count more (the weights were tuned there)."""
+    if not np.isfinite(sigma_mm) or sigma_mm <= 0:
+        return 1.0
+    f = min(1.0, reference_mm / sigma_mm)
+    return float(f * f if norm == "l2" else f)
+
+
+def landmark_error(projected: np.ndarray, detected: np.ndarray, use: np.ndarray, px_scale: np.ndarray) -> dict:
+    """Reprojection error of the inner 68 landmarks over all views.
+
+    projected, detected: (B, 68, 2) crop pixels (NaN missing); use: (B, 68) bool; px_scale: (B,)
+    original pixels per crop pixel. Returns mean px (original image), mean % of each view's
+    inter-ocular distance (outer eye corners), and per-view values."""
+    inner = np.zeros(projected.shape[1], bool)
+    inner[INNER_68] = True
+    ok = use & inner[None] & np.isfinite(detected).all(-1) & np.isfinite(projected).all(-1)
+    e = np.linalg.norm(np.nan_to_num(projected - detected), axis=-1)           # (B, 68) crop px
+    a, b = OUTER_EYE_CORNERS
+    iod = np.linalg.norm(detected[:, a] - detected[:, b], axis=-1)             # (B,) crop px
+    per_view = []
+    for i in range(len(e)):
+        if ok[i].any() and np.isfinite(iod[i]) and iod[i] > 0:
+            per_view.append({"px": float(e[i][ok[i]].mean() * px_scale[i]), "iod_pct": float(100 * e[i][ok[i]].mean() / iod[i]),
+                             "points": int(ok[i].sum())})
+        else:
+            per_view.append({"px": None, "iod_pct": None, "points": 0})
+    good = [p for p in per_view if p["px"] is not None]
+    n = sum(p["points"] for p in good)
+    if not n:
+        return {"px": None, "iod_pct": None, "per_view": per_view}
+    return {"px": sum(p["px"] * p["points"] for p in good) / n,
+            "iod_pct": sum(p["iod_pct"] * p["points"] for p in good) / n, "per_view": per_view}
+
+
+def coefficient_stats(c: np.ndarray, limit_sd: float = 3.0) -> dict:
+    """Size of coefficients (K,) in standard deviations: norm, rms, max |c|, how many beyond ``limit_sd``."""
+    c = np.asarray(c, np.float64)
+    if not len(c):
+        return {"norm_sd": 0.0, "rms_sd": 0.0, "max_abs_sd": 0.0, "beyond_limit": 0, "limit_sd": limit_sd}
+    return {"norm_sd": float(np.linalg.norm(c)), "rms_sd": float(np.sqrt(np.mean(c * c))),
+            "max_abs_sd": float(np.abs(c).max()), "beyond_limit": int((np.abs(c) > limit_sd).sum()), "limit_sd": limit_sd}
