@@ -93,7 +93,20 @@ def _facts(r: StageResult) -> list[tuple[str, Any]]:
         fl = d.get("final_losses") or {}
         cos = d.get("identity_cosine") or {}
         ref = d.get("refine") or {}
-        return [("views", ", ".join(v.get("group", "?") for v in d.get("views_used") or [])),
+        q = d.get("quality") or {}
+        lm = q.get("landmarks_inner") or {}
+        fin, ini = lm.get("final") or {}, lm.get("fit_init") or {}
+        ident = q.get("identity") or {}
+        quality = [
+            ("inner-landmark error, final vs fit-init (px, % of eye distance)",
+             None if fin.get("px") is None or ini.get("px") is None else
+             f"{fin['px']:.2f} ({fin.get('iod_pct') or 0:.2f} %) vs {ini['px']:.2f} ({ini.get('iod_pct') or 0:.2f} %)"),
+            ("identity coefficients: norm / largest (sd)",
+             None if "norm_sd" not in ident else f"{ident['norm_sd']:.2f} / {ident['max_abs_sd']:.2f}"),
+            ("depth weight per view (estimated noise)",
+             ", ".join(f"{v.get('group')} {v.get('depth_weight', 0):.2f} ({_fmt(v.get('noise_mm'))} mm)"
+                       for v in q.get("depth") or []) or None)]
+        return quality + [("views", ", ".join(v.get("group", "?") for v in d.get("views_used") or [])),
                 ("final depth loss", fl.get("depth")), ("final landmark loss", fl.get("landmarks")),
                 ("identity cosine input vs render", None if cos.get("final") is None
                  else f"{cos.get('init', float('nan')):.3f} -> {cos['final']:.3f}"),
