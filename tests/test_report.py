@@ -97,3 +97,31 @@ def test_page_opens_from_disk_in_chromium(tmp_path, run_cli):
     m = re.search(r'data-images="([^"]+)"', r.stdout)
     assert m is not None, r.stderr[-2000:]
     assert m.group(1) == "ok 3", m.group(1)
+
+
+def test_embedded_viewer_shows_the_head_from_disk(ict_model_dir, tmp_path, run_cli):
+    """With an export in the capture folder, the page opened from disk shows the head in its
+    inlined three.js viewer: the viewer's background surrounds non-background pixels."""
+    from hifihead.export import web
+    from test_export import make_ict_rig
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None or web.missing_tools() is not None:
+        missing_input("chromium or three.js not installed (./run.sh setup installs them)")
+    cap = _capture(tmp_path / "demo")
+    rig = make_ict_rig(ict_model_dir, tmp_path / "rig", size=32)
+    assert run_cli("export", rig, "--out", cap / "export").exit_code == 0
+    assert run_cli("report", cap, "--out", cap / "report").exit_code == 0
+    shot = tmp_path / "page.png"
+    subprocess.run([browser, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                    "--virtual-time-budget=20000", f"--screenshot={shot}", "--window-size=1100,1300",
+                    (cap / "report" / "index.html").as_uri()], capture_output=True, timeout=180)
+    img = artefacts.read_image(shot)[..., :3].astype(int)
+    bg = np.all(np.abs(img - [0x2B, 0x2F, 0x36]) <= 2, axis=-1)       # the viewer's background colour
+    assert bg.sum() > 10000, "the viewer did not render"
+    ys, xs = np.nonzero(bg)
+    box = img[ys.min():ys.max(), xs.min():xs.max()]
+    h, w = box.shape[:2]
+    centre = box[h // 3: 2 * h // 3, w // 4: w // 2]                  # the canvas's middle (sliders on the right)
+    head = ~np.all(np.abs(centre - [0x2B, 0x2F, 0x36]) <= 2, axis=-1)
+    assert head.mean() > 0.5, head.mean()
