@@ -15,14 +15,11 @@ times: the load average is printed.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import resource
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+import benchlib
 
 import cv2
 import numpy as np
@@ -57,33 +54,13 @@ def main() -> None:
                     help="the hifihead executable to time")
     args = ap.parse_args()
 
-    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         maps = Path(args.maps) if args.maps else make_maps(Path(args.optimize), Path(tmp) / "maps", args.maps_px)
         out = Path(tmp) / "head"
-        for _ in range(args.runs):
-            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            t = time.perf_counter()
-            p = subprocess.run([args.hifihead, "complete-head", args.views, args.optimize, str(maps), "--out", str(out),
-                                "--model", args.model, "--head-model", args.head_model],
-                               capture_output=True, text=True, env=os.environ.copy())
-            wall = time.perf_counter() - t
-            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            if p.returncode != 0:
-                sys.exit(f"complete-head failed ({p.returncode}):\n{p.stderr}")
-            timings = json.loads((out / "head.json").read_text())["timings"]
-            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-            runs.append((wall, timings, cpu))
-    best_wall = min(runs, key=lambda r: r[0])
-    best_stage = min(runs, key=lambda r: r[1]["total_s"])
-    print(f"complete-head {args.optimize} (maps {maps.name if args.maps else f'{args.maps_px} px'}): best of {args.runs}")
-    print(f"  wall (whole command) {best_wall[0]:.2f} s  (cpu {best_wall[2]:.2f} s)   all: "
-          + ", ".join(f"{r[0]:.2f}" for r in runs))
-    print(f"  stage total_s        {best_stage[1]['total_s']:.2f} s  (cpu {best_stage[1]['total_cpu_s']:.2f} s)   all: "
-          + ", ".join(f"{r[1]['total_s']:.2f}" for r in runs))
-    print("  stage breakdown (best stage run): "
-          + ", ".join(f"{k} {v:.2f}" for k, v in best_stage[1].items() if not k.startswith("total")))
-    print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        runs = benchlib.time_command([args.hifihead, "complete-head", args.views, args.optimize, maps, "--out", out,
+                                      "--model", args.model, "--head-model", args.head_model],
+                                     out / "head.json", args.runs, "complete-head")
+    benchlib.summary(f"complete-head {args.optimize} (maps {maps.name if args.maps else f'{args.maps_px} px'})", runs)
 
 
 if __name__ == "__main__":

@@ -13,13 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import resource
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+import benchlib
 
 
 def main() -> None:
@@ -32,27 +30,13 @@ def main() -> None:
     ap.add_argument("--hifihead", default=str(Path(sys.executable).with_name("hifihead")))
     args = ap.parse_args()
 
-    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "regional-fit"
-        for _ in range(args.runs):
-            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            t = time.perf_counter()
-            p = subprocess.run([args.hifihead, "regional-fit", args.views, args.optimize, "--out", str(out),
-                                "--bases", args.bases, "--model", args.model],
-                               capture_output=True, text=True, env=os.environ.copy())
-            wall = time.perf_counter() - t
-            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            if p.returncode != 0:
-                sys.exit(f"regional-fit failed ({p.returncode}):\n{p.stderr}")
-            doc = json.loads((out / "regional-fit.json").read_text())
-            cpu = (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)
-            runs.append((wall, doc["timings"], cpu))
-    best = min(runs, key=lambda r: r[0])
-    print(f"regional-fit {args.views} ({doc['resolution']['lo']} -> {doc['resolution']['hi']} px): best of {args.runs}")
-    print(f"  wall (whole command) {best[0]:.2f} s  (cpu {best[2]:.2f} s)   all: " + ", ".join(f"{r[0]:.2f}" for r in runs))
-    print("  stage breakdown (best run): " + ", ".join(f"{k} {v:.2f}" for k, v in best[1].items()))
-    print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+        runs = benchlib.time_command([args.hifihead, "regional-fit", args.views, args.optimize, "--out", out,
+                                      "--bases", args.bases, "--model", args.model],
+                                     out / "regional-fit.json", args.runs, "regional-fit")
+        res = json.loads((out / "regional-fit.json").read_text())["resolution"]
+    benchlib.summary(f"regional-fit {args.views} ({res['lo']} -> {res['hi']} px)", runs)
 
 
 if __name__ == "__main__":

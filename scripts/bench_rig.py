@@ -13,14 +13,11 @@ a machine shared with other jobs, compare CPU times as well as wall times.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import resource
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
+
+import benchlib
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -46,28 +43,13 @@ def main() -> None:
                     help="the hifihead executable to time")
     args = ap.parse_args()
 
-    runs = []
     with tempfile.TemporaryDirectory() as tmp:
         head = args.head or str(fixture_head(Path(tmp) / "head", args.model))
         out = Path(tmp) / "rig"
-        for _ in range(args.runs):
-            r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            t = time.perf_counter()
-            p = subprocess.run([args.hifihead, "rig", head, "--out", str(out), "--model", args.model,
-                                "--method", args.method], capture_output=True, text=True, env=os.environ.copy())
-            wall = time.perf_counter() - t
-            r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-            if p.returncode != 0:
-                sys.exit(f"rig failed ({p.returncode}):\n{p.stderr}")
-            timings = json.loads((out / "rig.json").read_text())["timings"]
-            runs.append((wall, timings, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime)))
-    best = min(runs, key=lambda r: r[0])
-    report = {"command": f"hifihead rig ({args.method}, {args.head or 'fixture head'})", "runs": args.runs,
-              "wall_s": [round(r[0], 2) for r in runs], "best_wall_cpu_s": round(best[2], 2),
-              "stage_total_s": [round(r[1]["total_s"], 2) for r in runs],
-              "best_stage_breakdown_s": {k: round(v, 2) for k, v in min(runs, key=lambda r: r[1]["total_s"])[1].items()},
-              "load_average": round(os.getloadavg()[0], 1), "cores": os.cpu_count()}
-    print(json.dumps(report, indent=1))
+        runs = benchlib.time_command([args.hifihead, "rig", head, "--out", out, "--model", args.model,
+                                      "--method", args.method], out / "rig.json", args.runs, "rig")
+    benchlib.summary(f"hifihead rig ({args.method}, {args.head or 'fixture head'})", runs)
+
 
 if __name__ == "__main__":
     main()

@@ -1,0 +1,60 @@
+"""Timing of a stage as a user runs it: the whole command in a fresh process, N times.
+
+Shared by the bench_<stage>.py scripts. Each run records the command's wall time (Python
+start-up, imports, model loading and writing included), its CPU time (user + sys of the
+child) and the stage's own ``timings`` from its JSON document. Medians are the headline (a
+best-of-N flatters a shared machine); the best run and the load average are printed too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+
+@dataclass
+class Run:
+    wall_s: float
+    cpu_s: float
+    timings: dict
+
+
+def time_command(cmd: list[str], document: Path, runs: int, name: str) -> list[Run]:
+    """Run ``cmd`` ``runs`` times; after each, read the stage's JSON ``document`` (its
+    ``timings``). Exits with the command's stderr when it fails."""
+    out = []
+    for _ in range(runs):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        p = subprocess.run([str(c) for c in cmd], capture_output=True, text=True, env=os.environ.copy())
+        wall = time.perf_counter() - t
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        if p.returncode != 0:
+            sys.exit(f"{name} failed ({p.returncode}):\n{p.stderr}")
+        timings = json.loads(Path(document).read_text()).get("timings") or {}
+        out.append(Run(wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), timings))
+    return out
+
+
+def summary(title: str, runs: list[Run]) -> None:
+    """Print medians (headline), best and all runs, and the median run's stage breakdown."""
+    walls = [r.wall_s for r in runs]
+    stage = [r.timings.get("total_s") for r in runs if isinstance(r.timings.get("total_s"), (int, float))]
+    median_run = sorted(runs, key=lambda r: r.wall_s)[len(runs) // 2]
+    print(f"{title}: {len(runs)} runs of the whole command")
+    print(f"  wall median {statistics.median(walls):.2f} s, best {min(walls):.2f} s   all: "
+          + ", ".join(f"{w:.2f}" for w in walls))
+    print(f"  cpu  median {statistics.median(r.cpu_s for r in runs):.2f} s")
+    if stage:
+        print(f"  stage total_s median {statistics.median(stage):.2f} s, best {min(stage):.2f} s")
+    print("  stage breakdown (median run): " + ", ".join(
+        f"{k} {v:.2f}" for k, v in median_run.timings.items()
+        if isinstance(v, (int, float)) and not k.startswith("total")))
+    print(f"  load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
