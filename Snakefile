@@ -19,6 +19,7 @@ include: "rules/albedo.smk"
 include: "rules/fit_init.smk"
 include: "rules/optimize.smk"
 include: "rules/build_3dmm.smk"
+include: "rules/hair.smk"
 
 
 rule all:

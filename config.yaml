@@ -64,6 +64,13 @@ build_3dmm:
   n_generated: 100000
   out: models/augmented
 
+# hair (rules/hair.smk): the style library ('hifihead model build-hair') and the per-capture
+# hair ('hifihead hair'; needs the rig, so it is not in the default target yet).
+hair:
+  library: models/hair   # the library package
+  resolution: 512        # texture size of each style and of hair_albedo.png
+  seed: 0                # strand streaks of the textures
+
 # Captures to process: name -> input files and how to read them.
 captures:
   demo:

@@ -22,6 +22,7 @@ STAGES = {
     "select-frames": ("select_frames", "select_frames"),
     "fit-init": ("fit_init", "fit_init"),
     "optimize": ("optimize", "optimize"),
+    "hair": ("hair", "hair"),
     "baseline": ("baseline", "baseline"),
     "score": ("score", "score"),
     "build-3dmm": ("build_3dmm", "build_3dmm"),

@@ -78,3 +78,28 @@ def build_albedo(dataset: Path, out: Path, resolution: int, components: int | No
     path = albedo.save(out, mean, basis, var, source, half=not full)
     click.echo(f"wrote {path}: {len(basis)} components at {resolution} px "
                f"({100 * float(var[:min(10, len(var))].sum() / max(var.sum(), 1e-30)):.1f}% variance in the first 10)")
+
+
+@model.command("build-hair")
+@click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package whose mean head the styles are generated on.")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Hair library folder to write, e.g. models/hair.")
+@click.option("--resolution", type=click.IntRange(64, 4096), default=512, show_default=True, help="Texture size per style.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the strand streaks.")
+def build_hair(model_dir: Path, out: Path, resolution: int, seed: int) -> None:
+    """Generate the hair library (13 styles: bald, buzz, short, side_part, fringe, receding,
+    medium, bob_volume, long_straight, long_wavy, ponytail, bun, afro) on the mean head of
+    MODEL into OUT.
+
+    OUT gets hair-library.json (schema data_schema/hair-library.v1.schema.json: each style's
+    parameters, length class, triangle count), styles/<name>.npz (the mesh on the mean head:
+    vertices, normals, uv, triangles), styles/<name>.png (RGBA: strand luminance, alpha =
+    coverage) and preview.png (every style from the front, side and back).
+    """
+    from ..hair import library, styles
+    from ..model import package
+    from ..progress import progress
+
+    path = library.build(package.load(model_dir), model_dir, out, styles.STYLES, resolution, seed,
+                         iterate=lambda xs: progress(xs, "hair styles", len(xs)))
+    click.echo(f"wrote {path}: {len(styles.STYLES)} styles")

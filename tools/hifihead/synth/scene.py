@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,6 +45,8 @@ class SimHead:
     expression_names: list[str] = field(default_factory=list)
     albedo_path: Path | None = None
     eye_triangles: np.ndarray | None = None    # (F,) bool: the eyeballs, to tell closed eyes
+    hair: Any = None                           # synth.scalp_hair.SimHair: scalp hair, rigid on the skull
+    hair_style: str | None = None              # the hair truth's label (also "bald", without hair)
 
     def shape(self, weights: dict[str, float]) -> np.ndarray:
         """Vertices (N, 3) with expression weights applied (names without the _L/_R suffix

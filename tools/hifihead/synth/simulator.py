@@ -189,20 +189,38 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
     v_cam = verts @ T[:3, :3].T + T[:3, 3]
     n_cam = (normals_model @ T[:3, :3].T).astype(np.float32)
     n_head = len(head.triangles)
-    frags = raycast(np.concatenate([v_cam, plan.torso_v]),
-                    np.concatenate([head.triangles, plan.torso_t + len(v_cam)]), K, plan.camera_rays)
-    pix, tri, bary = frags.hits()
-    on_head = tri < n_head
+    hair = head.hair
+    if hair is not None:  # rigid on the skull, between the head and the torso in the triangle list
+        v_hair = hair.vertices @ T[:3, :3].T + T[:3, 3]
+        n_hair_cam = (hair.normals @ T[:3, :3].T).astype(np.float32)
+        frags = raycast(np.concatenate([v_cam, v_hair, plan.torso_v]),
+                        np.concatenate([head.triangles, hair.triangles + len(v_cam),
+                                        plan.torso_t + len(v_cam) + len(v_hair)]), K, plan.camera_rays)
+        pix, tri, bary = frags.hits()
+        on_hair = (tri >= n_head) & (tri < n_head + len(hair.triangles))
+        tri = np.where(tri >= n_head + len(hair.triangles), tri - len(hair.triangles), tri)
+    else:
+        frags = raycast(np.concatenate([v_cam, plan.torso_v]),
+                        np.concatenate([head.triangles, plan.torso_t + len(v_cam)]), K, plan.camera_rays)
+        pix, tri, bary = frags.hits()
+        on_hair = np.zeros(len(tri), bool)
+    on_head = (tri < n_head) & ~on_hair
+    on_torso = (tri >= n_head) & ~on_hair
 
     normals = np.empty((len(pix), 3), np.float32)
     normals[on_head] = interpolate(tri[on_head], bary[on_head], n_cam[head.triangles])
-    if (~on_head).any():  # torso: flat shading is fine for a proxy
-        tv = plan.torso_v[plan.torso_t[tri[~on_head] - n_head]]
-        normals[~on_head] = np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])
+    if on_torso.any():  # torso: flat shading is fine for a proxy
+        tv = plan.torso_v[plan.torso_t[tri[on_torso] - n_head]]
+        normals[on_torso] = np.cross(tv[:, 1] - tv[:, 0], tv[:, 2] - tv[:, 0])
+    if on_hair.any():
+        hair_tri = hair.triangles[tri[on_hair] - n_head]
+        normals[on_hair] = interpolate(np.arange(len(hair_tri)), bary[on_hair], n_hair_cam[hair_tri])
     normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
     albedo = np.empty((len(pix), 3), np.float32)
     albedo[on_head] = _head_albedo(head, tri[on_head], bary[on_head])
-    albedo[~on_head] = plan.torso_color
+    albedo[on_torso] = plan.torso_color
+    if on_hair.any():
+        albedo[on_hair] = interpolate(np.arange(len(hair_tri)), bary[on_hair], hair.colors[hair_tri])
     radiance = plan.background.copy()
     radiance[pix] = _shade(albedo, normals, plan.rays[pix], plan.light, cfg)
 
@@ -218,7 +236,12 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
 
     yaw, pitch, roll = trajectory.angles_from_rotation(T[:3, :3])
     eyes_closed = weights.get("eyeBlink", 0.0) > 0.5 and _eyes_covered(head, T, K, tri[on_head], plan)
-    return {
+    extra = {}
+    if hair is not None:
+        mask = np.zeros(K.height * K.width, bool)
+        mask[pix[on_hair]] = True
+        extra["hair_mask"] = mask.reshape(K.height, K.width)
+    return {**extra,
         "index": i, "timestamp": float(a["timestamp"][i]), "color": color, "depth": depth,
         "model_to_camera": T, "yaw_deg": yaw, "pitch_deg": pitch, "roll_deg": roll,
         "distance_m": float(a["distance"][i]), "blurred": bool(plan.blurred[i]),
@@ -283,6 +306,7 @@ def write_capture(head: SimHead, cfg: SimConfig, capture_dir: Path, truth_dir: P
     P = np.eye(4)
     P[:3, :3] = rotation_matrix(store_rot)
     frames_truth = []
+    hair_masks: list[np.ndarray] = []
     r3d_frames = [] if r3d_path is not None else None
     source = {"kind": "simulated", "path": str(head.source), "camera": "truedepth"}
     with CaptureWriter(capture_dir, source=source, mode="video") as w:
@@ -295,20 +319,30 @@ def write_capture(head: SimHead, cfg: SimConfig, capture_dir: Path, truth_dir: P
             w.add_frame(jpeg.tobytes(), depth, f["timestamp"], source=f"simulated frame {f['index']}")
             if r3d_frames is not None:
                 r3d_frames.append((jpeg.tobytes(), depth))
-            truth = {k: v for k, v in f.items() if k not in ("color", "depth")}
+            truth = {k: v for k, v in f.items() if k not in ("color", "depth", "hair_mask")}
+            if "hair_mask" in f:
+                hair_masks.append(rotate_image(f["hair_mask"].astype(np.uint8) * 255, store_rot))
             truth["model_to_camera"] = (P @ f["model_to_camera"]).reshape(-1).tolist()
             frames_truth.append(truth)
         w.finish()
     if r3d_frames is not None:
         from ..capture.record3d import write_r3d
         write_r3d(r3d_path, iter(r3d_frames), K_store.matrix, cfg.protocol.fps, camera_type=1)
-    _write_truth(head, cfg, truth_dir, capture_dir, K_store, to_upright, frames_truth)
+    _write_truth(head, cfg, truth_dir, capture_dir, K_store, to_upright, frames_truth, hair_masks)
     return capture_dir, truth_dir
 
 
 def _write_truth(head: SimHead, cfg: SimConfig, truth_dir: Path, capture_dir: Path, K: Intrinsics,
-                 to_upright: int, frames: list[dict]) -> None:
+                 to_upright: int, frames: list[dict], hair_masks: list[np.ndarray] = ()) -> None:
     with artefacts.atomic_dir(truth_dir) as tmp:
+        hair = None
+        if head.hair is None and head.hair_style is not None:
+            hair = {"style": head.hair_style, "length_class": "bald", "colour_linear": None, "masks": None}
+        if head.hair is not None:  # the style label, colour and per-frame masks (stored orientation)
+            hair = {**head.hair.truth(), "masks": "hair_masks/{index:06d}.png"}
+            (tmp / "hair_masks").mkdir()
+            for f, m in zip(frames, hair_masks):
+                artefacts.write_image(tmp / "hair_masks" / f"{f['index']:06d}.png", m)
         artefacts.write_ply(tmp / "mesh.ply", head.vertices, head.triangles)
         (tmp / "face_vertices.json").write_text(json.dumps([int(i) for i in head.face_vertices]))
         albedo = None
@@ -326,4 +360,6 @@ def _write_truth(head: SimHead, cfg: SimConfig, truth_dir: Path, capture_dir: Pa
             "seed": cfg.seed, "n_vertices": len(head.vertices),
             "frames": frames,
         }
+        if hair is not None:
+            truth["hair"] = hair
         artefacts.write_json(tmp / "truth.json", truth, TRUTH_FORMAT)

@@ -1,0 +1,57 @@
+# Hair: the library of styles the project generates itself ('hifihead model build-hair' on
+# the model's mean head) and, per capture, the style chosen and fitted from the selected
+# views ('hifihead hair', on the rig's neutral head with optimize's poses and lighting).
+# config.yaml: hair. The rig rule comes with rules/rig.smk; until it lands, `hair` is not
+# part of `rule all` (run it as: snakemake --cores 2 results/demo/hair, once a rig exists).
+
+HAIR = config.get("hair", {}) or {}
+HAIR_LIBRARY = HAIR.get("library", "models/hair")
+
+
+rule hair_library:
+    input:
+        model=MODEL_DIR,
+    output:
+        library=directory(HAIR_LIBRARY),
+    params:
+        resolution=HAIR.get("resolution", 512),
+        seed=HAIR.get("seed", 0),
+    log:
+        "logs/hair/hair_library.log",
+    # 13 styles, ~1 s each; 0.5 GB
+    threads: 1
+    resources:
+        mem_mb=1500,
+        runtime=10,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{HIFIHEAD} model build-hair --model {input.model:q} --out {output.library:q} "
+        "--resolution {params.resolution} --seed {params.seed} > {log:q} 2>&1"
+
+
+rule hair:
+    input:
+        views=f"{RESULTS}/{{capture}}/views",
+        rig=f"{RESULTS}/{{capture}}/rig",
+        optimize=f"{RESULTS}/{{capture}}/optimize",
+        library=HAIR_LIBRARY,
+        model=MODEL_DIR,
+    output:
+        hair=directory(f"{RESULTS}/{{capture}}/hair"),
+    params:
+        resolution=HAIR.get("resolution", 512),
+        seed=HAIR.get("seed", 0),
+    log:
+        f"logs/{{capture}}/hair.log",
+    # MediaPipe segmentation + one ray cast per view, then one style: ~10 s, 1 GB
+    threads: 1
+    resources:
+        mem_mb=2000,
+        runtime=10,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{HIFIHEAD} hair {input.views:q} {input.rig:q} --out {output.hair:q} --optimize {input.optimize:q} "
+        "--library {input.library:q} --model {input.model:q} --resolution {params.resolution} "
+        "--seed {params.seed} > {log:q} 2>&1"
