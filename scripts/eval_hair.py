@@ -111,6 +111,7 @@ def main() -> None:
     ap.add_argument("--albedo", default="models/albedo")
     ap.add_argument("--library", default="models/hair")
     ap.add_argument("--rerun-hair", action="store_true", help="run 'hifihead hair' again on existing subjects")
+    ap.add_argument("--existing", action="store_true", help="only score subjects whose optimize folder exists")
     ap.add_argument("--out", type=Path, help="write the results as JSON here")
     args = ap.parse_args()
     pop = args.work / "population"
@@ -121,6 +122,8 @@ def main() -> None:
     by_name = {s.name: s for s in library_styles.STYLES}
     rows = []
     for i in range(args.n):
+        if args.existing and not (args.work / f"sub{i:04d}" / "optimize" / "optimize.json").is_file():
+            continue
         try:
             d = make_subject(args.work, i, args)
         except subprocess.CalledProcessError as e:

@@ -123,6 +123,8 @@ def _hairline(az_deg: np.ndarray, s: StyleParams) -> np.ndarray:
     knots = [0, 30, 55, 90, 115, 150, 180]
     heights = [front, front - 0.004 + 0.5 * s.recede, front - 0.022 + s.recede, 0.012,
                -0.02, -(0.045 + s.side_length), -(0.045 + s.side_length)]
+    if s.length > 0:  # hanging hair covers the ears: the scalp hair reaches the curtain's ring
+        heights[3] = heights[4] = -0.02
     hl = np.interp(np.abs(az_deg), knots, heights)
     if s.fringe is not None:  # the hair falls over the forehead to the fringe's height
         hl = np.where(np.abs(az_deg) < 45, np.minimum(hl, s.fringe), hl)

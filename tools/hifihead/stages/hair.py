@@ -21,8 +21,10 @@ FORMAT = "hifihead.hair/1"
 @click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
               help="Model package of the head's topology (parts, landmarks).")
 @click.option("--resolution", type=click.IntRange(64, 4096), default=512, show_default=True, help="hair_albedo.png size.")
+@click.option("--style", "force_style", default=None,
+              help="Use this library style instead of the estimated one (attributes, colour and fit as usual).")
 @click.option("--seed", type=int, default=0, show_default=True)
-def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, seed) -> None:
+def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, force_style, seed) -> None:
     """Estimate the hair of the person in VIEWS (a select-frames folder) and fit a library
     style to RIG's neutral head (RIG: a rig folder with rig.json and neutral.ply).
 
@@ -80,6 +82,11 @@ def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, seed
     fallback = notes[0] if lib is None else None
     if styles:
         best, costs = fit.choose(attrs, styles)
+        if force_style is not None:
+            named = {s.name: s for s in styles}
+            if force_style not in named:
+                raise click.BadParameter(f"not in the library ({', '.join(named)})", param_hint="--style")
+            best = named[force_style]
         chosen = best if best.volume > 0 else None
         if chosen is None and attrs.hair_pixels == 0:
             fallback = "no hair pixels in any view" + (f" ({'; '.join(attrs.notes)})" if attrs.notes else "")
@@ -112,6 +119,7 @@ def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, seed
         artefacts.write_json(tmp / "hair.json", {
             "style": style_name,
             "length_class": "bald" if chosen is None else chosen.length_class,
+            "chosen_by": "estimate" if force_style is None else "--style",
             "fallback": fallback,
             "notes": notes,
             "attributes": attrs.to_json(),
