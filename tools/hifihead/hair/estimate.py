@@ -171,7 +171,11 @@ def analyse_view(view: View, head: Head, person_prob: np.ndarray) -> ViewHair:
     skinlike_part = np.isin(part, SKIN_PARTS)
 
     linear = srgb_decode(view.color.reshape(-1, 3).astype(np.float32) / 255.0)
-    lab = linear_rgb_to_lab(linear)
+    # colours compared de-lit: on the head by the SH irradiance at its normals (so a shadowed
+    # cheek stays skin), elsewhere by the light's constant term
+    irr = np.broadcast_to(np.maximum(view.sh[0], 0.05), (H * W, 3)).copy()
+    irr[pix] = np.maximum(irradiance(n_cam[pix], view.sh), 0.05)
+    lab = linear_rgb_to_lab(linear / irr)
     # depth: the person is nearer than 25 cm behind the head's farthest rendered point
     head_far = float(frags.depth[frags.mask].max()) if frags.mask.any() else 1.0
     head_near = float(frags.depth[frags.mask].min()) if frags.mask.any() else 0.2
@@ -189,8 +193,13 @@ def analyse_view(view: View, head: Head, person_prob: np.ndarray) -> ViewHair:
     # lightness varies with the shading, chroma tells skin from hair: a wide floor on L
     skin_med, skin_spread = _robust(lab[ref], np.array([10.0, 3.0, 3.0]))
     not_skin = _distance(lab, skin_med, skin_spread) > SKIN_DISTANCE
-    scalp = on & skinlike_part & (y_rel > SCALP_FROM_M)
-    seed = scalp & not_skin
+    # the scalp, less the render's rim (a small misfit shows the wall there) and grazing
+    # normals (where the SH light extrapolates)
+    width = np.ptp(np.flatnonzero(frags.mask.any(axis=0))) if frags.mask.any() else 0
+    k = max(3, int(0.04 * width)) | 1
+    inner = cv2.erode(frags.mask.astype(np.uint8), np.ones((k, k), np.uint8)).reshape(-1) > 0
+    scalp = on & inner & skinlike_part & (y_rel > SCALP_FROM_M) & (np.abs(n_cam[:, 2]) > 0.3)
+    seed = scalp & not_skin & (person_prob.reshape(-1) > 0.5)
     hair = seed.copy()
     if seed.sum() >= 30:
         hair_med, hair_spread = _robust(lab[seed], np.array([6.0, 4.0, 4.0]))
@@ -216,7 +225,7 @@ def analyse_view(view: View, head: Head, person_prob: np.ndarray) -> ViewHair:
     oh = hair & on & scalp
     return ViewHair(group=view.group, hair=hair.reshape(H, W), head=frags.mask, scalp=scalp.reshape(H, W),
                     person=person.reshape(H, W), points=points.reshape(H, W, 3), head_points=pts.reshape(H, W, 3),
-                    on_head_linear=linear[oh], on_head_irradiance=irradiance(n_cam[oh], view.sh),
+                    on_head_linear=linear[oh], on_head_irradiance=irr[oh],
                     all_linear=linear[hair], ambient=view.sh[0].copy(), notes=notes)
 
 
