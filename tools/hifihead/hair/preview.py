@@ -39,7 +39,8 @@ def render(head_v: np.ndarray, head_t: np.ndarray, hair: HairMesh, hair_rgb: np.
     R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
     flip = np.diag([1.0, -1.0, -1.0])                     # model (y up, z to viewer) -> camera (y down, z away)
     centre = head_v.mean(axis=0)
-    to_cam = lambda p: (p - centre) @ R.T @ flip.T + np.array([0.0, -0.01, 0.75])
+    # far enough back for long hair and an afro: the head fills the upper two thirds
+    to_cam = lambda p: (p - centre) @ R.T @ flip.T + np.array([0.0, 0.03, 0.95])
     K = Intrinsics(size, size, size * 2.0, size * 2.0, size / 2, size / 2)
     dirs = pixel_rays(K).reshape(-1, 3)
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
