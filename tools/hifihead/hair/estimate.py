@@ -193,12 +193,15 @@ def analyse_view(view: View, head: Head, person_prob: np.ndarray) -> ViewHair:
     # lightness varies with the shading, chroma tells skin from hair: a wide floor on L
     skin_med, skin_spread = _robust(lab[ref], np.array([10.0, 3.0, 3.0]))
     not_skin = _distance(lab, skin_med, skin_spread) > SKIN_DISTANCE
-    # the scalp, less the render's rim (a small misfit shows the wall there) and grazing
-    # normals (where the SH light extrapolates)
+    # the scalp, less what may show the wall: the render's rim (a small misfit; phone depth
+    # is too smooth at the silhouette to tell) and pixels far behind the head
     width = np.ptp(np.flatnonzero(frags.mask.any(axis=0))) if frags.mask.any() else 0
     k = max(3, int(0.04 * width)) | 1
     inner = cv2.erode(frags.mask.astype(np.uint8), np.ones((k, k), np.uint8)).reshape(-1) > 0
-    scalp = on & inner & skinlike_part & (y_rel > SCALP_FROM_M) & (np.abs(n_cam[:, 2]) > 0.3)
+    rendered = frags.depth.reshape(-1)
+    behind = (d > 0) & (d > rendered + 0.03)
+    scalp = on & inner & skinlike_part & (y_rel > SCALP_FROM_M) & ~behind
+    facing = np.abs(n_cam[:, 2]) > 0.3           # where optimize's SH light is trustworthy
     seed = scalp & not_skin & (person_prob.reshape(-1) > 0.5)
     hair = seed.copy()
     if seed.sum() >= 30:
@@ -222,7 +225,7 @@ def analyse_view(view: View, head: Head, person_prob: np.ndarray) -> ViewHair:
     p_model = (p_cam - t) @ R
     points = np.where(on[:, None], pts, p_model)
     points[~hair] = np.nan
-    oh = hair & on & scalp
+    oh = hair & on & scalp & facing
     return ViewHair(group=view.group, hair=hair.reshape(H, W), head=frags.mask, scalp=scalp.reshape(H, W),
                     person=person.reshape(H, W), points=points.reshape(H, W, 3), head_points=pts.reshape(H, W, 3),
                     on_head_linear=linear[oh], on_head_irradiance=irr[oh],

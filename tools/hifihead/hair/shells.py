@@ -297,11 +297,11 @@ def _extra(c, frame: HeadFrame, skin: Skin, s: StyleParams) -> tuple[np.ndarray,
 
 
 def push_out(vertices: np.ndarray, skin: Skin, clearance: float = CLEARANCE_M) -> tuple[np.ndarray, int]:
-    """Vertices moved out along the skin normal to at least ``clearance`` off the skin (two
-    passes: a push can land near another triangle); how many moved."""
+    """Vertices moved out along the skin normal to at least ``clearance`` off the skin
+    (repeated: a push can land behind another triangle, in the folds of an ear); how many moved."""
     moved = np.zeros(len(vertices), bool)
     v = vertices.astype(np.float64).copy()
-    for _ in range(3):
+    for _ in range(10):
         sd, n = skin.signed_distance(v)
         low = sd < clearance
         if not low.any():
