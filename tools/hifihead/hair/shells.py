@@ -231,12 +231,14 @@ def generate(vertices: np.ndarray, skin_triangles: np.ndarray, landmarks68: np.n
     verts = np.concatenate(layers_v)
     uv = np.concatenate(layers_uv)
     tri = np.concatenate(tris).astype(np.int64)
+    verts, pushed = push_out(verts, skin)
+    # a vertex still behind the skin (deep in an ear's fold) takes its triangles with it
+    tri = tri[~(skin.signed_distance(verts)[0] < 0)[tri].any(axis=1)]
     # drop unused vertices
     used = np.unique(tri)
     remap = np.full(len(verts), -1, np.int64)
     remap[used] = np.arange(len(used))
     verts, uv, tri = verts[used], uv[used], remap[tri]
-    verts, pushed = push_out(verts, skin)
     streak = _streaks(resolution, rng)
     alpha = np.clip(cover_tex * (0.45 + 0.75 * streak), 0, 1)
     normals = vertex_normals(verts, tri)
