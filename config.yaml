@@ -123,6 +123,12 @@ refine_maps:
   steps: 200          # training steps: a reproducible length (null: the budget alone decides)
   tile: 544           # inference tiles (texels) and their overlap
   overlap: 32
+# hair (rules/hair.smk): the style library ('hifihead model build-hair') and the per-capture
+# hair ('hifihead hair'; needs the rig, so it is not in the default target yet).
+hair:
+  library: models/hair   # the library package
+  resolution: 512        # texture size of each style and of hair_albedo.png
+  seed: 0                # strand streaks of the textures
 
 # Captures to process: name -> input files and how to read them.
 captures:

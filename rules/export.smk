@@ -1,9 +1,10 @@
 # export: the rigged head as head.glb (glTF 2.0, morph targets), head.obj/.mtl, head.json and
-# the three.js viewer (hifihead export), from the rig folder.
+# the three.js viewer (hifihead export), from the rig folder and the hair.
 
 rule export:
     input:
         rig=rules.rig.output.rig,
+        hair=rules.hair.output.hair,
         model=MODEL_DIR,
     output:
         export=directory(f"{RESULTS}/{{capture}}/export"),
@@ -18,4 +19,5 @@ rule export:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{params.hifihead} export {input.rig:q} --out {output.export:q} --model {input.model:q} > {log:q} 2>&1"
+        "{params.hifihead} export {input.rig:q} --hair {input.hair:q} --out {output.export:q} --model {input.model:q} "
+        "> {log:q} 2>&1"

@@ -29,6 +29,7 @@ STAGES = {
     "refine-maps": ("refine_maps", "refine_maps"),
     "complete-head": ("complete_head", "complete_head"),
     "rig": ("rig", "rig"),
+    "hair": ("hair", "hair"),
     "export": ("export", "export"),
     "report": ("report", "report"),
     "baseline": ("baseline", "baseline"),
