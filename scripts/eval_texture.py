@@ -61,17 +61,26 @@ def band(linear: np.ndarray, size: int) -> np.ndarray:
 
 
 def albedo_metrics(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, labels: np.ndarray, size: int) -> dict:
+    """Face: hifihead.score.texture's full report; regions: the same PSNR and CIEDE2000 (gain
+    per region, as score.texture does per mask), SSIM only over the whole face (its masked
+    blurs over the full map per region cost minutes on the shared machine)."""
     out = {}
     gains = score_texture.gain_match(pred, truth, mask)
     bp, bt = band(pred * gains, size), band(truth, size)
     for name, m in [("face", mask)] + [(r, mask & (labels == k)) for k, r in enumerate(regions.NAMES)]:
         if m.sum() < 50:
             continue
-        rep, _ = score_texture.score(pred, truth, m)
-        n = rep["normalised"]
-        out[name] = {"psnr_db": n["psnr_db"], "ssim": n["ssim"], "ciede2000": n["ciede2000"]["mean"],
-                     "detail_ratio": float((bp[m] ** 2).sum() / max((bt[m] ** 2).sum(), 1e-30)),
-                     "band_psnr_db": float(10 * np.log10(1.0 / max(((bp[m] - bt[m]) ** 2).mean(), 1e-30)))}
+        if name == "face":
+            n = score_texture.score(pred, truth, m)[0]["normalised"]
+            row = {"psnr_db": n["psnr_db"], "ssim": n["ssim"], "ciede2000": n["ciede2000"]["mean"]}
+        else:
+            p = np.clip(pred[m] * score_texture.gain_match(pred, truth, m), 0, None)
+            mse = float(((srgb_encode(np.clip(p, 0, 1)) - srgb_encode(truth[m])) ** 2).mean())
+            de = score_texture.ciede2000(score_texture.linear_rgb_to_lab(p), score_texture.linear_rgb_to_lab(truth[m]))
+            row = {"psnr_db": float(10 * np.log10(1.0 / max(mse, 1e-30))), "ciede2000": float(de.mean())}
+        row["detail_ratio"] = float((bp[m] ** 2).sum() / max((bt[m] ** 2).sum(), 1e-30))
+        row["band_psnr_db"] = float(10 * np.log10(1.0 / max(((bp[m] - bt[m]) ** 2).mean(), 1e-30)))
+        out[name] = row
     return out
 
 
@@ -89,6 +98,7 @@ def score_head(o: Path, subject: Path, bases: tb.RegionalBases) -> dict:
     weight = cv2.imread(str(rf / "weight_512.png"), cv2.IMREAD_GRAYSCALE)
     mask = (cv2.resize(weight, (size, size), interpolation=cv2.INTER_NEAREST) > 0) & (bases.labels_hi != regions.OUTSIDE)
     coeffs = dict(np.load(rf / "coefficients.npz"))
+    rf_doc = json.loads((rf / "regional-fit.json").read_text())
     raw, _ = regional.synthesize(bases, coeffs)
     preds = {"global": up(artefacts.read_exr(o / "optimize" / "albedo.exr"), size),
              "delit-lo": up(artefacts.read_exr(rf / "delit_512.exr"), size),
@@ -104,7 +114,7 @@ def score_head(o: Path, subject: Path, bases: tb.RegionalBases) -> dict:
     return {"mask_texels": int(mask.sum()),
             "albedo": {k: albedo_metrics(v, truth, mask, bases.labels_hi, size) for k, v in preds.items()},
             "normal_deg": {k: angular_error(v, truth_n, mask) for k, v in normals.items()},
-            "seconds": json.loads((rf / "regional-fit.json").read_text())["timings"]["total_s"]}
+            "seconds": rf_doc["timings"]["total_s"], "settings": rf_doc["settings"]}
 
 
 def mean_over(heads: list[dict]) -> dict:
@@ -117,7 +127,7 @@ def mean_over(heads: list[dict]) -> dict:
         for region in ["face", *regions.NAMES]:
             vals = [p[region] for p in per if region in p]
             if vals:
-                out["albedo"][row][region] = {k: float(np.mean([v[k] for v in vals])) for k in vals[0]}
+                out["albedo"][row][region] = {k: float(np.mean([v[k] for v in vals if k in v])) for k in vals[0]}
     for k in {k for h in heads for k in h["normal_deg"]}:
         out["normal_deg"][k] = float(np.mean([h["normal_deg"][k] for h in heads if k in h["normal_deg"]]))
     return out

@@ -77,7 +77,7 @@ def test_fit_reproduces_a_training_head_and_generalises(package, population):
     inside = B.labels_hi != regions.OUTSIDE
     w = (B.labels_lo != regions.OUTSIDE).astype(np.float32)
     a, n, lo = _maps(population / "train" / "subjects" / "0003", B)
-    alb, nrm = regional.synthesize(B, regional.fit_coefficients(B, lo, w))
+    alb, nrm = regional.synthesize(B, regional.fit_coefficients(B, lo, w, ridge=1e-4))
     assert alb.shape == nrm.shape == (HI, HI, 3)
     assert _psnr(alb, a, inside) > 45                                     # in the span: nearly exact
     assert np.allclose(np.linalg.norm(nrm, axis=-1), 1, atol=1e-3)
@@ -124,3 +124,15 @@ def test_bad_input(population, package, ict_model_dir, tmp_path, run_cli):
     (broken / "texture-bases.json").write_text((package / "texture-bases.json").read_text())
     with pytest.raises(InputError, match="incomplete or corrupt"):
         tb.load(broken)
+
+
+def test_residual_correction_moves_the_fit_towards_its_target(package, population):
+    B = tb.load(package)
+    _, _, lo = _maps(population / "held" / "subjects" / "0000", B)
+    w = (B.labels_lo != regions.OUTSIDE).astype(np.float32)
+    c = regional.fit_coefficients(B, lo, w)
+    plain, _ = regional.synthesize(B, c)
+    fixed, _ = regional.synthesize(B, c, lo, w)
+    m = w > 0
+    err = [np.abs(cv2.resize(x, (LO, LO), interpolation=cv2.INTER_AREA) - lo)[m].mean() for x in (plain, fixed)]
+    assert err[1] < 0.7 * err[0]

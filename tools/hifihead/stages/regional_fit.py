@@ -37,9 +37,13 @@ import click
               help="Model package of optimize's mesh.")
 @click.option("--hi", type=int, default=None, help="Required output resolution: bases of another one are an error.")
 @click.option("--w-tv", type=float, default=1e-4, show_default=True, help="Weight of the total-variation term.")
-@click.option("--ridge", type=float, default=1e-3, show_default=True, help="Weight of the coefficient prior.")
+@click.option("--ridge", type=float, default=0.1, show_default=True,
+              help="Weight of the coefficient prior (the paper's 1e-3 overfits the de-lit map's errors).")
+@click.option("--seam-sigma", type=float, default=0.0, show_default=True,
+              help="Add the per-region smooth residual of the fit (this sigma, lo texels; 0 = off): "
+                   "hides region seams but copies the de-lit map's errors.")
 def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
-                 w_tv: float, ridge: float) -> None:
+                 w_tv: float, ridge: float, seam_sigma: float) -> None:
     """Fit the regional texture bases to the de-lit VIEWS (select-frames) using OPTIMIZE's
     shape, poses and lighting; write the hi-resolution albedo and normal maps into OUT.
 
@@ -55,6 +59,6 @@ def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_
     """
     from ..texture import pipeline
 
-    doc = pipeline.run(views, optimize, out, bases_dir, model_dir, hi=hi, w_tv=w_tv, ridge=ridge)
+    doc = pipeline.run(views, optimize, out, bases_dir, model_dir, hi=hi, w_tv=w_tv, ridge=ridge, seam_sigma=seam_sigma)
     click.echo(f"wrote {out}: {doc['resolution']['hi']} px albedo + normal, coverage {doc['coverage']:.2f}, "
                f"{doc['timings']['total_s']:.2f} s")

@@ -70,14 +70,15 @@ def single_threaded():
 
 def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path,
         hi: int | None = None, w_tv: float = regional.W_TV, ridge: float = regional.RIDGE,
-        min_cos: float = delight.MIN_COS, shadow: float = delight.SHADOW) -> dict:
-    """Run regional-fit; writes OUT atomically and returns the regional-fit.json document."""
+        min_cos: float = delight.MIN_COS, shadow: float = delight.SHADOW, seam_sigma: float = 0.0) -> dict:
+    """Run regional-fit; writes OUT atomically and returns the regional-fit.json document.
+    seam_sigma > 0 adds ``regional.residual_correction`` with that sigma (lo texels)."""
     with single_threaded():
-        return _run(views_dir, optimize_dir, out, bases_dir, model_dir, hi, w_tv, ridge, min_cos, shadow)
+        return _run(views_dir, optimize_dir, out, bases_dir, model_dir, hi, w_tv, ridge, min_cos, shadow, seam_sigma)
 
 
 def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
-         w_tv: float, ridge: float, min_cos: float, shadow: float) -> dict:
+         w_tv: float, ridge: float, min_cos: float, shadow: float, seam_sigma: float) -> dict:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     opt = artefacts.read_json(optimize_dir / "optimize.json", OPTIMIZE_FORMAT)
@@ -104,7 +105,9 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     coeffs = regional.fit_coefficients(bases, tex.albedo, tex.weight, w_tv=w_tv, ridge=ridge)
     timings["fit_s"] = time.perf_counter() - t
     t = time.perf_counter()
-    albedo, normal = regional.synthesize(bases, coeffs, tex.albedo, tex.weight)
+    albedo, normal = regional.synthesize(bases, coeffs)
+    if seam_sigma > 0:
+        albedo = albedo + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight, sigma=seam_sigma)
     timings["synthesize_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -134,7 +137,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
                                "coverage": float(tex.covered.ravel()[bases.index_lo[k]].mean())
                                if len(bases.index_lo[k]) else 0.0}
                         for k, (name, c) in enumerate(coeffs.items())},
-            "settings": {"w_tv": w_tv, "ridge": ridge, "min_cos": min_cos, "shadow": shadow},
+            "settings": {"w_tv": w_tv, "ridge": ridge, "min_cos": min_cos, "shadow": shadow, "seam_sigma": seam_sigma},
             "coverage": float(tex.covered[inside].mean()),
             "views": tex.views,
             "timings": timings,

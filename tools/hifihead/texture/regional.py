@@ -4,13 +4,14 @@ Loss (the paper's, with a quadratic total variation so the minimum is one linear
 
     L(c) = sum_texels w |I(c) - I_init|^2 + w_tv sum_neighbours |I(c)_p - I(c)_q|^2 + ridge |c|^2
 
-with I(c) the low-resolution albedo of all regions' modes (c in standard deviations, so
-ridge = 1e-3 is the MAP estimate for a per-texel colour noise of ~0.03 linear). The data and
+with I(c) the low-resolution albedo of all regions' modes (c in standard deviations; ridge
+= sigma^2 would be the MAP estimate for independent per-texel colour noise sigma). The data and
 ridge terms are block-diagonal over regions; the TV term couples neighbouring regions at their
 borders (and its interior part smooths where w = 0); with the data term a sum over texels the paper's
 w_tv = 1e-4 barely acts, and the remaining steps between independently fitted regions are
-removed by a per-region smooth residual correction instead (``residual_correction``, on by
-default in ``synthesize`` given the target). Its normal matrix depends on the bases
+reduced by an optional per-region smooth residual correction (``residual_correction``, in
+``synthesize`` given the target; off in regional-fit by default: it also copies the de-lit
+map's errors, -2.2 dB vs truth on a tuning head). Its normal matrix depends on the bases
 only and is precomputed with them (``tv_normal_matrix``), so a fit costs one
 (sum K_k)-square solve plus the weighted Gram matrices of the regions' low modes.
 """
@@ -24,7 +25,10 @@ import numpy as np
 from .regions import OUTSIDE
 
 W_TV = 1e-4
-RIDGE = 1e-3
+# The paper's 1e-3 (the MAP weight for ~0.03 independent colour noise) overfits the de-lit
+# unwrap's spatially correlated errors: on two tuning heads (seed 4000, not the evaluation's)
+# 0.1 raised the face PSNR vs truth 33.03 -> 34.55 and 31.32 -> 31.50 dB.
+RIDGE = 0.1
 CORRECTION_SIGMA = 2.0      # lo texels (8 hi texels); on the demo the cheek/beard step fell from 3x the target's to 1.3x
 
 
