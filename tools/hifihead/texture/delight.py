@@ -7,9 +7,9 @@ normal in the camera (optimize's mesh and model -> camera pose), visibility by t
 colour sampled from the linear image, quality weight = cos(normal, view ray). The shading is
 optimize's model: irradiance = sum_k sh_k H_k(n) with the same basis (``render.deferred
 .sh_basis``) and the per-view 27 SH values, so albedo = colour / irradiance. Texels seen at
-a grazing angle (cos < ``min_cos``) or in an attached shadow (irradiance luminance below
-``shadow`` x the view's median) are dropped: their de-lit value divides noise by a small
-number. The views are then assigned and Laplacian-pyramid blended as fit-init does.
+a grazing angle (cos < ``min_cos``), in an attached shadow (irradiance of any channel below
+``shadow`` x that channel's median in the view) or with an implausible de-lit value (> 1.2 in
+a channel) are dropped: their de-lit value divides noise by a small number. The views are then assigned and Laplacian-pyramid blended as fit-init does.
 """
 
 from __future__ import annotations
@@ -94,19 +94,23 @@ def delit_unwrap(views_dir: Path, views_doc: dict, optimize_doc: dict, model: Mo
         col, w, pix = T.unwrap_view(V @ R.T + t, None, model.triangles, layout, lin, K, texels=(Pc, Nc))
         n = Nc / np.maximum(np.linalg.norm(Nc, axis=-1, keepdims=True), 1e-12)
         irr = irradiance(n, u["sh"])
-        lum = luminance(irr)
         seen = w > 0
-        median = float(np.median(lum[seen])) if seen.any() else 1.0
+        # per channel: optimize's SH can make one channel's irradiance small or even negative
+        # on some normals while the luminance looks fine (seen on a held-out head)
+        median = np.median(irr[seen], axis=0) if seen.any() else np.ones(3, np.float32)
         grazing = seen & (w < min_cos)
-        shadowed = seen & ~grazing & (lum < shadow * median)
-        w = np.where(grazing | shadowed, 0.0, w).astype(np.float32)
-        delit = np.where((w > 0)[..., None], col / np.maximum(irr, 1e-3), 0.0).astype(np.float32)
+        shadowed = seen & ~grazing & (irr < shadow * median).any(axis=-1)
+        delit = col / np.maximum(irr, 1e-3)
+        implausible = seen & ~grazing & ~shadowed & (delit > 1.2).any(axis=-1)    # no diffuse albedo is > 1
+        w = np.where(grazing | shadowed | implausible, 0.0, w).astype(np.float32)
+        delit = np.where((w > 0)[..., None], delit, 0.0).astype(np.float32)
         pts2d = np.array([[np.nan, np.nan] if p is None else p for p in v["landmarks"]["points2d"]], np.float64)
         hulls.append(T.sample_mask(T.hull_mask(pts2d, K), pix))
         colours.append(delit), weights.append(w)
         stats.append({"group": u["group"], "frame": int(u["frame"]), "texels_seen": int(seen.sum()),
                       "dropped_grazing": int(grazing.sum()), "dropped_shadow": int(shadowed.sum()),
-                      "median_irradiance": median})
+                      "dropped_implausible": int(implausible.sum()),
+                      "median_irradiance": float(luminance(median))})
     names = [u["group"] for u in used]
     front = names.index("front") if "front" in names else 0
     masks = T.view_masks(weights, hulls, front=front)
