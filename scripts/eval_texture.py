@@ -22,7 +22,8 @@ Albedo: PSNR / SSIM / CIEDE2000 after per-channel gain normalisation (hifihead.s
 Normals (regional, refined, and a flat map as the baseline): mean angular error over the mask.
 Detail: a difference-of-Gaussians band of the sRGB luminance (sigma 0.5 and 1.5 texels at
 1024 px, scaled with the resolution: pores, brow hairs, stubble) -> ratio of the prediction's
-band energy to the truth's (1.0 = as much detail as the truth) and the band's PSNR.
+band energy to the truth's (1.0 = as much detail as the truth) and the band's PSNR, over the
+mask eroded by the band's support.
 Writes OUT/summary.json and OUT/table.md.
 """
 
@@ -67,6 +68,9 @@ def albedo_metrics(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, labels
     out = {}
     gains = score_texture.gain_match(pred, truth, mask)
     bp, bt = band(pred * gains, size), band(truth, size)
+    # the band's support must not reach past the mask (the de-lit map is 0 where unseen)
+    r = max(1, round(3 * 1.5 * size / 1024))
+    inner = cv2.erode(mask.astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8)) > 0
     for name, m in [("face", mask)] + [(r, mask & (labels == k)) for k, r in enumerate(regions.NAMES)]:
         if m.sum() < 50:
             continue
@@ -78,8 +82,9 @@ def albedo_metrics(pred: np.ndarray, truth: np.ndarray, mask: np.ndarray, labels
             mse = float(((srgb_encode(np.clip(p, 0, 1)) - srgb_encode(truth[m])) ** 2).mean())
             de = score_texture.ciede2000(score_texture.linear_rgb_to_lab(p), score_texture.linear_rgb_to_lab(truth[m]))
             row = {"psnr_db": float(10 * np.log10(1.0 / max(mse, 1e-30))), "ciede2000": float(de.mean())}
-        row["detail_ratio"] = float((bp[m] ** 2).sum() / max((bt[m] ** 2).sum(), 1e-30))
-        row["band_psnr_db"] = float(10 * np.log10(1.0 / max(((bp[m] - bt[m]) ** 2).mean(), 1e-30)))
+        mi = m & inner
+        row["detail_ratio"] = float((bp[mi] ** 2).sum() / max((bt[mi] ** 2).sum(), 1e-30))
+        row["band_psnr_db"] = float(10 * np.log10(1.0 / max(((bp[mi] - bt[mi]) ** 2).mean(), 1e-30)))
         out[name] = row
     return out
 
