@@ -92,6 +92,7 @@ cluster_env() {
 #    puppeteer-core for the export's tests; skipped when node_modules matches the lock.
 node_env() {
   local stamp="$ROOT/node_modules/.hifihead-stamp" want
+  [ -f package-lock.json ] || { log "no package-lock.json: skipping the npm packages"; return 0; }
   want=$(sha256sum package-lock.json | cut -c1-16)
   if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then return; fi
   log "installing npm packages (npm ci)"

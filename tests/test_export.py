@@ -280,7 +280,15 @@ def make_cap_hair(hair: Path) -> np.ndarray:
     np.savez(hair / "hair.npz", vertices=v.astype(np.float32), normals=(v / np.linalg.norm(v, axis=1, keepdims=True)),
              uv=uv.astype(np.float32), triangles=tri.astype(np.int32))
     artefacts.write_image(hair / "hair_albedo.png", np.full((16, 16, 4), (60, 40, 20, 200), np.uint8))
-    (hair / "hair.json").write_text(json.dumps({"format": "hifihead.hair/1", "style": "test-cap"}))
+    doc = {"format": "hifihead.hair/1", "style": "test-cap", "length_class": "above_ears", "fallback": None,
+           "attributes": {"coverage": 1.0, "hairline_m": 0.06, "fringe": False, "volume_m": 0.01, "length_m": 0.0,
+                          "length_class": "above_ears", "tie": None, "colour_linear": [0.05, 0.03, 0.02],
+                          "hair_pixels": 1000},
+           "colour": {"linear": [0.05, 0.03, 0.02], "eumelanin": 3.0, "pheomelanin": 0.1}, "scale": 1.0,
+           "material": {"name": "hair", "albedo": "hair_albedo.png", "alpha": "MASK"},
+           "metrics": {"n_vertices": len(v), "n_triangles": len(tri), "inside_vertices": 0},
+           "files": {"mesh": "hair.npz", "albedo": "hair_albedo.png"}}
+    (hair / "hair.json").write_text(json.dumps(doc))
     return v
 
 

@@ -20,9 +20,18 @@ from hifihead.synth import scalp_hair, scene, simulator, trajectory
 K_SMALL = Intrinsics(240, 320, 296.36, 296.87, 119.87, 159.73)
 
 
+_ICT_DIR: list[str] = []
+
+
+def ict_dir() -> str:
+    """The session's imported ICT package (the `model` fixture sets it)."""
+    return _ICT_DIR[0]
+
+
 @pytest.fixture(scope="module")
-def model():
-    return package.load("models/ict")
+def model(ict_model_dir):
+    _ICT_DIR[:] = [str(ict_model_dir)]
+    return package.load(ict_model_dir)
 
 
 @pytest.fixture(scope="module")
@@ -69,7 +78,7 @@ def test_melanin_round_trip():
 
 def test_library_package(model, tmp_path):
     subset = tuple(styles.BY_NAME[n] for n in ("bald", "short", "ponytail"))
-    path = library.build(model, "models/ict", tmp_path / "hair", subset, resolution=64)
+    path = library.build(model, ict_dir(), tmp_path / "hair", subset, resolution=64)
     lib = library.load(tmp_path / "hair")
     assert [s.name for s in lib.styles] == ["bald", "short", "ponytail"]
     doc = artefacts.read_json(path, library.FORMAT)
@@ -174,8 +183,8 @@ def long_hair_case(model, tmp_path_factory):
     h = _sim_head(model, "long_straight", seed=1)
     masks = _write_views(tmp, model, h)
     lib = tmp / "lib"
-    library.build(model, "models/ict", lib, styles.STYLES, resolution=64)
-    res = CliRunner().invoke(cli, ["hair", str(tmp / "views"), str(tmp / "rig"), "--out", str(tmp / "hair"),
+    library.build(model, ict_dir(), lib, styles.STYLES, resolution=64)
+    res = CliRunner().invoke(cli, ["hair", "--model", ict_dir(), str(tmp / "views"), str(tmp / "rig"), "--out", str(tmp / "hair"),
                                    "--library", str(lib), "--resolution", "128"])
     assert res.exit_code == 0, res.output
     return tmp, h, masks
@@ -204,7 +213,7 @@ def test_stage_bald_fallbacks(long_hair_case, tmp_path):
     tmp, _, _ = long_hair_case
     (tmp_path / "lib").mkdir()
     (tmp_path / "lib" / "hair-library.json").write_text("{broken")
-    res = CliRunner().invoke(cli, ["hair", str(tmp / "views"), str(tmp / "rig"), "--out", str(tmp_path / "out"),
+    res = CliRunner().invoke(cli, ["hair", "--model", ict_dir(), str(tmp / "views"), str(tmp / "rig"), "--out", str(tmp_path / "out"),
                                    "--library", str(tmp_path / "lib"), "--resolution", "64"])
     assert res.exit_code == 0, res.output
     doc = json.loads((tmp_path / "out" / "hair.json").read_text())
@@ -217,7 +226,7 @@ def test_stage_bad_rig(long_hair_case, tmp_path):
     (tmp_path / "rig").mkdir()
     (tmp_path / "rig" / "rig.json").write_text("{}")
     artefacts.write_ply(tmp_path / "rig" / "neutral.ply", np.zeros((10, 3)), np.array([[0, 1, 2]]))
-    res = CliRunner().invoke(cli, ["hair", str(tmp / "views"), str(tmp_path / "rig"), "--out", str(tmp_path / "out"),
+    res = CliRunner().invoke(cli, ["hair", "--model", ict_dir(), str(tmp / "views"), str(tmp_path / "rig"), "--out", str(tmp_path / "out"),
                                    "--optimize", str(tmp / "optimize")])
     assert res.exit_code == 2 and "neutral.ply" in res.output
     assert not (tmp_path / "out").exists()
@@ -227,8 +236,8 @@ def test_bald_head_comes_out_bald(model, tmp_path):
     h = _sim_head(model, "bald", seed=2)
     _write_views(tmp_path, model, h)
     lib = tmp_path / "lib"
-    library.build(model, "models/ict", lib, tuple(styles.BY_NAME[n] for n in ("bald", "buzz", "short")), resolution=64)
-    res = CliRunner().invoke(cli, ["hair", str(tmp_path / "views"), str(tmp_path / "rig"), "--out", str(tmp_path / "hair"),
+    library.build(model, ict_dir(), lib, tuple(styles.BY_NAME[n] for n in ("bald", "buzz", "short")), resolution=64)
+    res = CliRunner().invoke(cli, ["hair", "--model", ict_dir(), str(tmp_path / "views"), str(tmp_path / "rig"), "--out", str(tmp_path / "hair"),
                                    "--library", str(lib), "--resolution", "64"])
     assert res.exit_code == 0, res.output
     doc = json.loads((tmp_path / "hair" / "hair.json").read_text())
