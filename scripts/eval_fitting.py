@@ -39,6 +39,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 HIFIHEAD = str(Path(sys.executable).parent / "hifihead")
 FFHQ = REPO.parent / "shared" / "data" / "ffhq-uv-head-1"
@@ -331,6 +333,20 @@ def main() -> int:
             if any(per[n].get(m) for n in pops):
                 lines.append(f"| {LABELS[m]} | " + " | ".join(fmt((per[n].get(m) or {}).get("after_mean"))
                                                           for n in pops) + " |")
+        lines.append("")
+        # the spread over heads: each head's mean after ICP, summarised across heads
+        lines += [f"**over the {len(pops)} heads: each head's mean after ICP (mm), summarised**", "",
+                  "| method | mean | median | p90 | worst |", "|---|---|---|---|---|"]
+        summary["over_heads"] = {}
+        for m in methods:
+            vals = [(per[n].get(m) or {}).get("after_mean") for n in pops]
+            vals = np.array([v for v in vals if v is not None], float)
+            if len(vals):
+                st = {"mean": float(vals.mean()), "median": float(np.median(vals)),
+                      "p90": float(np.percentile(vals, 90)), "worst": float(vals.max()), "heads": int(len(vals))}
+                summary["over_heads"][m] = st
+                lines.append(f"| {LABELS[m]} | {fmt(st['mean'])} | {fmt(st['median'])} | {fmt(st['p90'])} | "
+                             f"{fmt(st['worst'])} |")
         lines.append("")
     ok_all = True
     for s in subs:
