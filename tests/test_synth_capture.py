@@ -133,3 +133,13 @@ def test_external_head_units_and_render():
     centre = f["depth"][300:340, 220:260]
     assert 0.38 < np.median(centre[centre > 0]) < 0.50
     assert f["color"][300:340, 220:260].mean() > 60  # textured skin, not background or black
+
+
+def test_expression_events_fit_short_captures():
+    """A capture shorter than a blink gets no event rather than a crash."""
+    from hifihead.synth import trajectory
+
+    for n in (1, 4, 6, 12):
+        proto = trajectory.Protocol(n_frames=n)
+        ev = trajectory.expression_events(proto, np.random.default_rng(0))
+        assert ev["eyeBlink"].shape == ev["jawOpen"].shape == (n,)

@@ -76,7 +76,8 @@ def expression_events(protocol: Protocol, rng: np.random.Generator) -> dict[str,
         for _ in range(count):
             for _attempt in range(50):
                 start = int(rng.integers(int(0.1 * n), max(int(0.9 * n) - length, int(0.1 * n) + 1)))
-                if not busy[max(0, start - 3):start + length + 3].any():
+                # short captures: an event must fit inside them
+                if start + length <= n and not busy[max(0, start - 3):start + length + 3].any():
                     break
             else:
                 continue
