@@ -65,7 +65,7 @@ def _crops(path: Path, albedos, normals, labels, names, size: int = 192) -> None
 
 def main() -> None:
     from hifihead.refine import infer, package
-    from hifihead.refine.degrade import capture_blur, resize
+    from hifihead.refine.degrade import resize
     from hifihead.refine.training_data import OFF_FACE, population_maps, read_square_map
     from hifihead.texture import bases as texture_bases
     from hifihead.texture import regional

@@ -20,7 +20,6 @@ from hifihead.export import glb
 from hifihead.export.meshes import MORPH_EPS_M, tangents
 from hifihead.model import ict, package
 
-from conftest import REPO
 
 # ARKit's 52 blendshapes in ARKit's order (ARFaceAnchor.BlendShapeLocation)
 ARKIT = ["eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",

@@ -8,7 +8,6 @@ import shutil
 import subprocess
 
 import numpy as np
-import pytest
 
 from hifihead import artefacts, schemas
 from hifihead.report import collect
