@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 from functools import partial
 
+import cv2
 import numpy as np
 import pytest
 
@@ -36,11 +37,12 @@ def test_depth_noise_and_quantisation_are_estimated_from_the_depth():
     q = Q.depth_quality(raw, m)
     assert q.zero_step_fraction > 0.5 and abs(q.step_mm - 1.1) < 0.15, q
     assert q.sigma_mm >= 1.1 / np.sqrt(12) * 0.9
-    # clean depth keeps its weight, noisier depth counts as reference / sigma (l1) or squared (l2)
-    assert Q.depth_weight(0.2, 0.35, "l1") == 1.0
-    assert Q.depth_weight(0.7, 0.35, "l1") == pytest.approx(0.5)
-    assert Q.depth_weight(0.7, 0.35, "l2") == pytest.approx(0.25)
-    assert Q.depth_weight(float("nan"), 0.35, "l1") == 1.0
+    # clean depth keeps its weight; white noise beyond the reference counts as reference^2 / noise^2
+    def dq(noise, step=0.0, corr=1.0):
+        return Q.DepthQuality(noise, step, 0.0, float(np.hypot(noise, step / np.sqrt(12))), 1000, corr)
+    assert Q.depth_weight(dq(0.2), 0.35) == 1.0
+    assert Q.depth_weight(dq(0.7), 0.35) == pytest.approx(0.25)
+    assert Q.depth_weight(dq(float("nan")), 0.35) == 1.0
 
 
 def test_smoothed_terraces_are_found_and_their_pixels_count_as_fewer_samples():
@@ -52,7 +54,13 @@ def test_smoothed_terraces_are_found_and_their_pixels_count_as_fewer_samples():
     assert q.terrace_mm > 0 and q.correlation_px >= 1.0
     for clean in (z, z + rng.normal(0, 0.3e-3, z.shape)):          # smooth or noisy, not quantised
         assert Q.depth_quality(clean, m, focal_px=420.0).step_mm == 0.0
-    assert Q.depth_weight(0.7, 0.35, "l1", correlation_px=2.0) == pytest.approx(0.25)
+    # quantisation adds step^2 / 12 per sample, counted once per correlated pixel: 1.2 mm terraces
+    # shared by 3 pixels weigh as noise of sqrt(0.4^2 + 0.36) = 0.72 mm against a 0.4 mm reference
+    w = Q.depth_weight(Q.DepthQuality(0.3, 1.2, 0.0, 0.47, 1000, 3.0), 0.4)
+    assert w == pytest.approx(0.16 / (0.16 + 3 * 1.44 / 12))
+    assert Q.correlation_area(rng.normal(size=(80, 80)), np.ones((80, 80), bool)) == pytest.approx(1.0, abs=0.1)
+    smooth = cv2.GaussianBlur(rng.normal(size=(80, 80)), (0, 0), 1.0)
+    assert Q.correlation_area(smooth, np.ones((80, 80), bool)) > 4.0       # a 1-px blur shares errors: ~5.6
 
 
 def test_geman_mcclure_weights_stop_outliers_pulling():
@@ -78,18 +86,25 @@ def test_hair_vertices_are_the_ones_under_the_mask_grown_in_model_space():
     assert not hair_vertices(V, -N, T[None], intr, [mask], 0.011).any()         # facing away: not seen
 
 
-def test_smile_score_separates_a_slight_smile(ict_model):
+def test_smile_score_measures_the_smile_weight_against_the_identitys_own_mouth(ict_model):
     from hifihead.fitting.optimize import smile_score
+    from hifihead.fitting.settings import Settings
     lm = np.asarray(ict_model.vertex_sets["landmarks68"])
     names = ict_model.expression_names
+    K = ict_model.identity.shape[0]
+    threshold = Settings().absorb_smile_weight
 
     def image(V):                                                 # frontal view: y down
         return V[lm, :2] * np.array([1.0, -1.0])
 
-    V = ict_model.shape(np.zeros(ict_model.identity.shape[0]))
-    smile = 0.3 * sum(ict_model.expressions[names.index(n)] for n in ("mouthSmile_L", "mouthSmile_R"))
-    assert abs(smile_score(image(V), ict_model)) < 0.5
-    assert smile_score(image(V + smile), ict_model) > 2.0          # achieved 2.15 (the test scene: 3.6)
+    smile = sum(ict_model.expressions[names.index(n)] for n in ("mouthSmile_L", "mouthSmile_R"))
+    rng = np.random.default_rng(3)
+    for c in [np.zeros(K)] + [rng.normal(0, 1, K) for _ in range(3)]:
+        V = ict_model.shape(c)
+        neutral, smiling = smile_score(image(V), ict_model, c), smile_score(image(V + 0.3 * smile), ict_model, c)
+        assert abs(neutral) < 0.05 and abs(smiling - 0.3) < 0.05, (neutral, smiling)      # achieved 0.000 / 0.300
+        # both sides of the gate with margin (neutral captures measure <= 0.13 from fit-init's shape)
+        assert neutral < 0.5 * threshold and smiling > 1.25 * threshold
 
 
 def test_landmark_error_and_coefficient_stats():
@@ -148,14 +163,11 @@ def errors(ict_model, ict_model_dir, scenes, tmp_path_factory):
 
 
 # Measured on this 96-px scene (mm, front-camera face error; scripts/eval_robust_knobs.py): clean
-# 0.52, beard 0.55 (1.08x), smile 0.44 (0.84x), portrait 0.77 (1.50x: the 1.3x target is not met
-# yet, strict xfail so the day a change meets it the test says so). Before issue 15's robust
+# 0.52, beard 0.55 (1.08x), smile 0.44 (0.84x), portrait 0.58 (1.13x; 0.77, 1.50x, before the
+# depth weight counted the terraces' correlated quantisation error). Before issue 15's robust
 # fit: clean 0.31 (helped by a hair mask that took shaded cheeks for hair), portrait 0.69, beard
 # 3.87, smile 1.16.
-_UNMET = pytest.mark.xfail(strict=True, reason="issue 15: portrait depth within 1.3x of clean not reached yet")
-
-
-@pytest.mark.parametrize("knob", [pytest.param("portrait", marks=_UNMET), "beard", "smile"])
+@pytest.mark.parametrize("knob", ["portrait", "beard", "smile"])
 def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, errors, knob):
     clean, _ = errors["clean"]
     err, doc = errors[knob]
@@ -171,7 +183,7 @@ def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, e
         assert doc["settings"]["expressions"] == []
 
 
-@pytest.mark.parametrize("knob,bound", [("clean", 1.0), ("portrait", 1.5), ("beard", 1.1), ("smile", 0.9)])
+@pytest.mark.parametrize("knob,bound", [("clean", 1.0), ("portrait", 1.2), ("beard", 1.1), ("smile", 0.9)])
 def test_each_difficulty_stays_near_its_measured_error(errors, knob, bound):
     """Regression guard at ~2x of what is achieved (see above)."""
     assert errors[knob][0] < bound, errors[knob][0]
@@ -185,6 +197,9 @@ def test_quality_block_and_depth_weights(errors):
     assert q["identity"]["norm_sd"] > 0 and q["identity_fit_init"]["norm_sd"] == 0.0
     _, doc = errors["portrait"]
     assert all(d["sigma_mm"] > 0.1 for d in doc["quality"]["depth"])
+    # terraced depth: a step, correlated errors and the lower weight, all found from the depth
+    assert all(d["step_mm"] > 0.9 and d["correlation_px"] > 2.0 and d["depth_weight"] < 0.5
+               for d in doc["quality"]["depth"])                   # achieved 1.10-1.12, 2.7-3.0, 0.34-0.37
 
 
 def test_one_noisy_view_cannot_bend_the_face(ict_model, ict_model_dir, tmp_path):

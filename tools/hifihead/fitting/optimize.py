@@ -209,7 +209,7 @@ def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, d
     centre_model = model.mean[face_v].mean(0)
     no_hair = [np.ones((S, S), bool) if v.hair_zone is None else ~v.hair_zone for v in views]
     dq = [Q.depth_quality(v.depth, v.face_mask & keep, float(v.intrinsics[0])) for v, keep in zip(views, no_hair)]
-    scale = [np.full((S, S), Q.depth_weight(q.sigma_mm, s.depth_noise_reference_mm, s.depth_norm, q.correlation_px)) for q in dq]
+    scale = [np.full((S, S), Q.depth_weight(q, s.depth_noise_reference_mm)) for q in dq]
     return Problem(
         views=views, size=S, sub=sub, mean=mean, basis=basis, expr=expr,
         tris=torch.tensor(remap[tris_full], dtype=torch.long, device=device),
@@ -618,44 +618,72 @@ def single_view_settings(s: Settings, n_views: int) -> tuple[Settings, list[str]
     return s, notes
 
 
-def smile_score(p68: np.ndarray, model: package.MorphableModel, identity: np.ndarray | None = None) -> float:
-    """How much a front view's 68 landmarks (68, 2; image px, y down) show a smile against the
-    neutral face of ``identity`` (K,) (fit-init's; None: the mean face), in standard deviations
-    of the model's identity population: the z-score of the mouth width over the
-    inter-ocular distance plus that of the mouth corners' lift towards the upper lip's centre
-    (same unit; the lower lip is left out: a beard hides it)."""
+# mouth landmarks the smile test reads: the corners, the upper lip (outer 48-54, inner 60-64);
+# the lower lip is left out (a beard hides it)
+SMILE_POINTS = np.r_[48:55, 60:65]
+
+
+def _mouth_features(P: np.ndarray, up: float) -> np.ndarray:
+    """(..., 68, >= 2) landmarks -> (..., 2 * len(SMILE_POINTS)) mouth points in a frame of the
+    eyes: origin at the outer eye corners' midpoint, x along 36 -> 45, unit = their distance,
+    y up (``up`` = -1 for image coordinates, y down; 1 for the model's)."""
+    P = np.asarray(P, np.float64)[..., :2]
+    a, b = P[..., 36, :], P[..., 45, :]
+    iod = np.linalg.norm(b - a, axis=-1)[..., None]
+    ex = (b - a) / iod
+    ey = np.stack([-ex[..., 1], ex[..., 0]], -1)
+    d = P[..., SMILE_POINTS, :] - ((a + b) / 2)[..., None, :]
+    u = np.einsum("...pk,...k->...p", d, ex) / iod
+    v = up * np.einsum("...pk,...k->...p", d, ey) / iod
+    return np.concatenate([u, v], -1)
+
+
+def smile_score(p68: np.ndarray, model: package.MorphableModel, identity: np.ndarray | None = None,
+                landmark_sd: float = 0.02) -> float:
+    """mouthSmile weight that a front view's 68 landmarks (68, 2; image px, y down) show against
+    the neutral face of ``identity`` (K,) (fit-init's; None: the mean face).
+
+    The upper mouth's points in the eyes' frame (``_mouth_features``) are explained, linearised
+    at that neutral face, by an identity change (prior N(0, 1) per mode: what fit-init's shape
+    may still be off by), landmark noise (``landmark_sd`` x the eye distance) and a weight e of
+    mouthSmile_L + mouthSmile_R; e is their generalised least-squares estimate (the identity's
+    covariance as noise): a wide or upturned mouth that an identity explains scores ~0, so a
+    smile is told from the identity's own mouth by its shape, not by a population z-score."""
     lm = np.asarray(model.vertex_sets["landmarks68"])
-    mu, B = np.asarray(model.mean, np.float64)[lm], np.asarray(model.identity[:, lm], np.float64)
-
-    def stats(P, up):                       # (..., 68, >= 2) -> (width, lift) / IOD
-        iod = np.linalg.norm(P[..., 45, :2] - P[..., 36, :2], axis=-1)
-        width = np.linalg.norm(P[..., 54, :2] - P[..., 48, :2], axis=-1) / iod
-        lift = up * (2 * P[..., 51, 1] - (P[..., 48, 1] + P[..., 54, 1])) / (2 * iod)
-        return np.stack([width, lift], -1)
-
-    ref = mu if identity is None else mu + np.tensordot(np.asarray(identity, np.float64), B[:len(identity)], axes=1)
-    s0 = stats(ref, -1.0)                   # model frame: y up
-    sd = np.sqrt(((stats(mu[None] + B, -1.0) - stats(mu, -1.0)) ** 2).sum(0))   # linearised, c ~ N(0, 1)
-    obs = stats(np.asarray(p68, np.float64), 1.0)
-    return float(((obs - s0) / sd).sum()) if np.isfinite(obs).all() else float("nan")
+    B = np.asarray(model.identity[:, lm], np.float64)
+    ref = np.asarray(model.mean, np.float64)[lm]
+    if identity is not None:
+        ref = ref + np.tensordot(np.asarray(identity, np.float64), B[:len(identity)], axes=1)
+    names = model.expression_names
+    smile = sum(np.asarray(model.expressions[names.index(n)], np.float64)[lm] for n in ("mouthSmile_L", "mouthSmile_R"))
+    f0 = _mouth_features(ref, 1.0)
+    J_id = _mouth_features(ref[None] + B, 1.0) - f0             # (K, F): one sd of each mode
+    j_s = _mouth_features(ref + smile, 1.0) - f0                # (F,): weight 1 of both smiles
+    r = _mouth_features(p68, -1.0) - f0
+    if not np.isfinite(r).all():
+        return float("nan")
+    cov = J_id.T @ J_id + landmark_sd ** 2 * np.eye(len(f0))
+    ci = np.linalg.solve(cov, np.stack([j_s, r], 1))
+    return float(j_s @ ci[:, 1] / (j_s @ ci[:, 0]))
 
 
 def multiview_settings(s: Settings, views: list[C.ViewCrop], model: package.MorphableModel,
                        identity: np.ndarray) -> tuple[Settings, list[str]]:
     """With several views and no ``expressions`` set, ``absorb_expressions`` are on (prior
     ``weights.expression_reg``) when the front view's landmarks show a smile against fit-init's
-    neutral face ``identity`` (``smile_score`` above ``absorb_smile_score``): it then moves expression weights, not the identity (the
-    output mesh stays neutral). Off for a neutral mouth: the expression shapes would otherwise
+    neutral face ``identity`` (``smile_score``, the mouthSmile weight they show, above
+    ``absorb_smile_weight``): it then moves expression weights, not the identity (the output
+    mesh stays neutral). Off for a neutral mouth: the expression shapes would otherwise
     soak up identity."""
     if len(views) < 2 or s.expressions or not s.absorb_expressions:
         return s, []
     front = next((v for v in views if v.group == "front"), views[0])
     z = smile_score(front.p68, model, identity)
-    if not z > s.absorb_smile_score:
+    if not z > s.absorb_smile_weight:
         return s, []
     s = copy.deepcopy(s)
     s.expressions = list(s.absorb_expressions)
-    return s, [f"landmarks show a smile ({z:.1f} sd): expressions {', '.join(s.expressions)} absorb it "
+    return s, [f"landmarks show a smile (mouthSmile {z:.2f}): expressions {', '.join(s.expressions)} absorb it "
                f"(prior {s.weights.expression_reg:g})"]
 
 

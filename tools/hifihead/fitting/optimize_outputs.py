@@ -120,7 +120,7 @@ def quality(pb, res, ident: np.ndarray, init_ident, s) -> dict:
     depth = []
     for v, q in zip(pb.views, pb.depth_quality or []):
         depth.append({"group": v.group, **q.to_dict(),
-                      "depth_weight": Q.depth_weight(q.sigma_mm, s.depth_noise_reference_mm, s.depth_norm, q.correlation_px),
+                      "depth_weight": Q.depth_weight(q, s.depth_noise_reference_mm),
                       "facial_hair_pixels": 0 if v.hair_mask is None else int(v.hair_mask.sum())})
     return {
         "landmarks_inner": {"final": Q.landmark_error(_as68(res.projected, B), det, both, px),

@@ -15,13 +15,18 @@ Depth quality (``depth_quality``), per view, from the depth itself:
   Filtered (smoothed) terraces keep no zero steps but their depth values still bunch at
   multiples of the step: the phase coherence |mean exp(2 pi i z / q)| of the face's depth
   values peaks there (``terrace_step``; a smooth surface's values give no peak).
-- sigma = sqrt(noise^2 + step^2 / 12): the per-sample standard deviation the MAP weighting of
-  the depth uses (``depth_weight``).
-- correlation: a terrace's quantisation error is one value across the terrace, so its pixels
-  are not independent samples: ``terrace_mm`` = step / median slope, ``correlation_px`` =
-  that in pixels (>= 1), and the depth likelihood counts 1 / correlation_px of a sample per
-  pixel (effective sample count); the depth refinement, which samples the depth about every
-  millimetre, counts terrace_mm / its sample spacing the same way.
+- sigma = sqrt(noise^2 + step^2 / 12): the per-sample standard deviation (reported; the
+  refinement's prior grows with it). ``depth_weight`` turns noise, step and correlation into
+  the view's MAP weight (Fisher information relative to the reference noise).
+- correlation: the quantisation error is a function of the depth alone, one value across a
+  terrace and along its iso-depth contour, so neighbouring pixels do not err independently:
+  ``terrace_mm`` = step / median slope, and ``correlation_px`` (when a step is found) = the
+  larger of the terrace width in pixels and the correlation area of the plane-fit residuals
+  (sum of their autocorrelation coefficients over the 3 x 3 lags, ``correlation_area``; 1 for
+  independent errors, 2.7-3.0 on the simulator's smoothed 1.1 mm terraces, where the error
+  against the true depth measures 2.2-2.8). The depth likelihood counts 1 / correlation_px of
+  a sample per pixel (effective sample count); the depth refinement, which samples the depth
+  about every millimetre, counts terrace_mm / its sample spacing the same way.
 
 Fit quality (``landmark_error``, ``coefficient_stats``): inner-landmark reprojection error in
 pixels and in % of the inter-ocular distance, and the size of the identity coefficients in
@@ -125,6 +130,21 @@ def terrace_step(values_mm: np.ndarray, lo_mm: float = 0.3, hi_mm: float = 2.0, 
     return float(q[np.flatnonzero(peak)[-1]]) if peak.any() else 0.0
 
 
+def correlation_area(field: np.ndarray, mask: np.ndarray, radius: int = 1) -> float:
+    """Sum of the autocorrelation coefficients of ``field`` (H, W) over ``mask`` at lags within
+    ``radius`` (the centre counts 1): how many pixels' worth of one error a pixel's neighbourhood
+    holds (1 for independent errors). By FFT, no loop over pixels."""
+    H, W = field.shape
+    e = np.where(mask, field - field[mask].mean(), 0.0)
+    shape = (2 * H, 2 * W)
+    F, M = np.fft.rfft2(e, shape), np.fft.rfft2(mask.astype(np.float64), shape)
+    ac = np.fft.irfft2(F * np.conj(F), shape) / np.maximum(np.fft.irfft2(M * np.conj(M), shape), 1.0)
+    if ac[0, 0] <= 0:
+        return 1.0
+    lags = np.arange(-radius, radius + 1)
+    return float(ac[np.ix_(lags % shape[0], lags % shape[1])].sum() / ac[0, 0])
+
+
 def depth_quality(depth_m: np.ndarray, mask: np.ndarray, focal_px: float | None = None,
                   window_mm: float = 2.0) -> DepthQuality:
     """Noise and quantisation of one view's depth (metres, 0 = none) over ``mask`` (H, W).
@@ -155,21 +175,28 @@ def depth_quality(depth_m: np.ndarray, mask: np.ndarray, focal_px: float | None 
         if len(g):
             terrace = step / max(float(np.median(g)), 1e-6) * (pixel_mm if focal_px else 1.0)
     corr = max(1.0, terrace / pixel_mm) if focal_px else max(1.0, terrace)
+    if step > 0:
+        corr = max(corr, correlation_area(res, use & (np.abs(res) < 10.0)))
     return DepthQuality(noise, step, f0, float(np.hypot(noise, step / np.sqrt(12.0))), int(use.sum()), float(corr),
                         float(terrace))
 
 
-def depth_weight(sigma_mm: float, reference_mm: float, norm: str, correlation_px: float = 1.0) -> float:
-    """MAP scale of the depth term for a view of noise ``sigma_mm``: the negative log-likelihood
-    is |r| / b (Laplace, ``l1``) or r^2 / (2 sigma^2) (``l2``), so against a view of the
-    reference noise the weight goes as reference / sigma (squared for l2). Capped at 1: depth
-    cleaner than the reference does not count more (the weights were tuned there). Pixels
-    whose errors are shared by ``correlation_px`` pixels count as 1 / correlation_px of a
-    sample each."""
-    if not np.isfinite(sigma_mm) or sigma_mm <= 0:
+def depth_weight(q: DepthQuality, reference_mm: float) -> float:
+    """MAP scale of one view's depth term: its Fisher information per pixel relative to a view of
+    the reference noise (the one the weights were tuned on), N_eff / sigma^2 against N / reference^2.
+
+    The per-pixel error is the reference's (model misfit and the noise the weights were tuned
+    with) plus what this view adds: white noise beyond the reference, and the quantisation error
+    step^2 / 12, which one error shares over ``correlation_px`` pixels (its effective sample count
+    is N / correlation_px, so it counts correlation_px times):
+        w = reference^2 / (reference^2 + max(0, noise^2 - reference^2) + correlation_px step^2 / 12).
+    Clean depth (noise <= reference, no step) keeps w = 1. The same for the l1 and l2 losses: the
+    loss shape decides how outliers pull, the weight how much the view's depth knows."""
+    if not np.isfinite(q.noise_mm) or q.noise_mm < 0:
         return 1.0
-    f = min(1.0, reference_mm / sigma_mm)
-    return float((f * f if norm == "l2" else f) / max(1.0, correlation_px))
+    r2 = reference_mm ** 2
+    excess = max(0.0, q.noise_mm ** 2 - r2) + max(1.0, q.correlation_px) * q.step_mm ** 2 / 12.0
+    return float(r2 / (r2 + excess))
 
 
 def landmark_error(projected: np.ndarray, detected: np.ndarray, use: np.ndarray, px_scale: np.ndarray) -> dict:

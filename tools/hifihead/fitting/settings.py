@@ -122,14 +122,16 @@ class Settings:
     absorb_expressions: list[str] = field(default_factory=lambda: list(ABSORB_EXPRESSIONS))
                                          # with several views and no `expressions`: these absorb a slight
                                          # expression in the capture (prior weights.expression_reg); [] = off
-    absorb_smile_score: float = 2.0      # ... when the front landmarks' smile_score (sd) exceeds this
+    absorb_smile_weight: float = 0.2     # ... when the mouthSmile weight the front landmarks show
+                                         # (optimize.smile_score) exceeds this (neutral captures measure
+                                         # <= 0.13, a 0.3 smile 0.30-0.45)
     shape_components: int | None = None  # None = all of the package's modes
     albedo_components: int | None = None
     albedo_resolution: int = 256         # albedo map size during the optimisation
-    depth_noise_reference_mm: float = 0.4   # MAP weighting: a view whose estimated depth sigma
-                                         # (fitting.quality) exceeds this gets its depth term scaled by
-                                         # reference / sigma, and the refinement's prior by sigma / reference
-                                         # (the weights were tuned on depth of 0.27-0.36 mm)
+    depth_noise_reference_mm: float = 0.4   # MAP weighting (fitting.quality.depth_weight): a view's
+                                         # depth term is scaled by ref^2 / (ref^2 + noise beyond ref ^2
+                                         # + correlation x step^2 / 12), the refinement's prior by
+                                         # sigma / ref (the weights were tuned on depth of 0.27-0.36 mm)
     facial_hair: bool = True             # beard/moustache pixels left out of the depth and RGB losses
     facial_hair_margin: float = 0.03     # ... grown by this x crop size (the mask stops short of the
                                          # hair's edge, where the volume is thin but not skin)
