@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 
 import jsonschema
 import pytest
@@ -40,3 +41,21 @@ def test_config_yaml_fits_schema():
 def test_bad_artefact_is_named():
     with pytest.raises(InputError, match=r"x\.json: does not match capture.v1.schema.json .*required"):
         schemas.validate_format({"format": "hifihead.capture/1"}, "hifihead.capture/1", "x.json")
+
+
+def test_long_simple_arrays_are_checked_like_jsonschema(tmp_path):
+    """The fast path for long arrays of simple items (schemas._items) accepts what
+    jsonschema accepts and leaves the errors to jsonschema (same message, same place)."""
+    schema = {"type": "object", "properties": {"p": {"type": "array", "items": {
+        "type": ["array", "null"], "items": {"type": "number"}, "minItems": 2, "maxItems": 2}}}}
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps(schema))
+    good = {"p": [[0.5, 1], None] * 20}
+    schemas.validate(good, path)
+    assert jsonschema.Draft202012Validator(schema).is_valid(good)
+    for bad, where in [({"p": [[0.5, 1]] * 30 + [[0.5, "x"]]}, "p/30/1"), ({"p": [[0.5, 1]] * 30 + [[1.0]]}, "p/30"),
+                       ({"p": [[True, 1]] * 12}, "p/11/0")]:
+        expected = jsonschema.exceptions.best_match(jsonschema.Draft202012Validator(schema).iter_errors(bad))
+        assert "/".join(map(str, expected.absolute_path)) == where
+        with pytest.raises(InputError, match=rf"at {where}: {re.escape(expected.message)}"):
+            schemas.validate(bad, path, "x.json")
