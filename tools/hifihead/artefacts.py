@@ -376,8 +376,9 @@ def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> No
 
 
 def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
-              channels: tuple[str, ...] | None = None) -> None:
-    """Write a float map (H, W) or (H, W, C) as a ZIP-compressed EXR, atomically.
+              channels: tuple[str, ...] | None = None, compression: str = "zip") -> None:
+    """Write a float map (H, W) or (H, W, C) as an EXR, atomically: ZIP-compressed, or with
+    another of OpenEXR's lossless ``compression`` ("rle", "none", ...).
 
     Default channel names: Y for one channel, R,G,B(,A) for three or four.
     """
@@ -388,7 +389,7 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
         channels = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c) or tuple(f"C{i}" for i in range(c))
     spec = oiio.ImageSpec(w, h, c, oiio.HALF if half else oiio.FLOAT)
     spec.channelnames = channels
-    spec.attribute("compression", "zip")
+    spec.attribute("compression", compression)
     spec.attribute("DateTime", "")             # else OpenImageIO stamps capDate: reruns would differ
     with atomic_file(path) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
