@@ -33,7 +33,8 @@ rule hair_library:
 rule hair:
     input:
         views=rules.select_frames.output.views,
-        rig=rules.rig.output.rig,
+        # the completed head (= the rig's neutral.ply), so that hair runs beside the rig
+        head=rules.complete_head.output.head,
         optimize=rules.optimize.output.fit,
         library=HAIR_LIBRARY,
         model=MODEL_DIR,
@@ -53,6 +54,6 @@ rule hair:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{params.hifihead} hair {input.views:q} {input.rig:q} --out {output.hair:q} --optimize {input.optimize:q} "
+        "{params.hifihead} hair {input.views:q} {input.head:q} --out {output.hair:q} --optimize {input.optimize:q} "
         "--library {input.library:q} --model {input.model:q} --resolution {params.resolution} "
         "--seed {params.seed} > {log:q} 2>&1"

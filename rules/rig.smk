@@ -17,7 +17,8 @@ rule rig:
     params:
         hifihead=HIFIHEAD,
         method=RIG.get("method", "additive"),
-    threads: 2
+    # one core: hair (its other input is the same complete-head folder) runs on the other
+    threads: 1
     resources:
         mem_mb=2000,
         runtime=5,

@@ -2,6 +2,7 @@
 
     python scripts/bench_pipeline.py [--runs 3] [--capture demo] [--results results/bench]
     python scripts/bench_pipeline.py --imports [--runs 5]
+    python scripts/bench_pipeline.py --dag [--runs 3] [--cores 2]
 
 The models (models/ict, albedo, texture, refine, head, hair) must exist: they are built once
 and not timed. The stage commands are Snakemake's own (a dry run of the per-capture rules with
@@ -21,6 +22,13 @@ fresh process. Per stage and run:
 
 Medians over the runs are printed per stage, with the sum of the medians and the median
 total, the load average (1 min) at each stage's start, and a JSON record under RESULTS.
+
+``--dag`` instead times the DAG as users run it: ``snakemake --cores 2`` on the capture's export
+(the per-capture rules only), from an empty ``RESULTS/CAPTURE`` each run, so independent jobs
+(hair beside rig) run at once and Snakemake's own start-up and scheduling count: per run the
+wall, the CPU of the whole process tree and the load, medians printed, record
+``RESULTS/bench_dag.json``; the wall of a dry run (Snakemake parsing the workflow and building
+the DAG, no job) is printed beside it.
 
 ``--compare BEFORE AFTER`` prints two such records side by side (markdown). ``--imports``
 instead times ``import hifihead.stages.<stage>`` in a fresh interpreter
@@ -123,6 +131,33 @@ def pipeline(a) -> None:
     print(f"record: {results / 'bench_pipeline.json'}")
 
 
+def dag(a) -> None:
+    results = a.results.resolve()
+    target = f"{results}/{a.capture}/export"
+    cmd = ["snakemake", "--cores", str(a.cores), "--quiet", "all", "--config", f"results={results}",
+           "--allowed-rules", *RULES, "--", target]
+    (REPO / "logs" / a.capture).mkdir(parents=True, exist_ok=True)
+    runs = []
+    for i in range(a.runs):
+        shutil.rmtree(results / a.capture, ignore_errors=True)
+        dry = measure_command([*cmd[:1], "-n", *cmd[1:]], cwd=REPO)
+        m = measure_command(cmd, cwd=REPO)
+        if m.returncode != 0 or dry.returncode != 0:
+            sys.exit(f"snakemake failed ({m.returncode}): {' '.join(cmd)}")
+        runs.append({"wall_s": m.wall_s, "cpu_s": m.cpu_s, "rss_mb": m.rss_mb, "load": m.load,
+                     "dry_run_wall_s": dry.wall_s})
+        print(f"run {i + 1}/{a.runs}: {m.wall_s:.1f} s wall, {m.cpu_s:.1f} s CPU (load {m.load:.1f}); "
+              f"dry run {dry.wall_s:.1f} s", flush=True)
+        (results / "bench_dag.json").write_text(json.dumps({"capture": a.capture, "cores": a.cores,
+                                                            "command": cmd, "runs": runs}, indent=1))
+    med = statistics.median
+    print(f"\n`{' '.join(cmd[:3])} ...` on '{a.capture}' (the per-capture DAG, models built), medians of "
+          f"{a.runs}: {med(r['wall_s'] for r in runs):.1f} s wall, {med(r['cpu_s'] for r in runs):.1f} s CPU, "
+          f"peak RSS {max(r['rss_mb'] for r in runs):.0f} MB, load {min(r['load'] for r in runs):.1f}-"
+          f"{max(r['load'] for r in runs):.1f}; dry run {med(r['dry_run_wall_s'] for r in runs):.1f} s wall")
+    print(f"record: {results / 'bench_dag.json'}")
+
+
 def _record(path: Path, capture: str, jobs: list[tuple[str, str]], runs: list[list[StageRun]]) -> None:
     path.write_text(json.dumps({"capture": capture, "cores": os.cpu_count(), "commands": dict(jobs),
                                 "runs": [[asdict(s) for s in r] for r in runs]}, indent=1))
@@ -197,6 +232,8 @@ def main() -> None:
     ap.add_argument("--capture", default="demo")
     ap.add_argument("--results", type=Path, default=REPO / "results/bench")
     ap.add_argument("--imports", action="store_true", help="time each stage module's import instead")
+    ap.add_argument("--dag", action="store_true", help="time 'snakemake --cores N' on the capture instead")
+    ap.add_argument("--cores", type=int, default=2, help="--cores of the --dag run")
     ap.add_argument("--compare", nargs=2, type=Path, metavar=("BEFORE", "AFTER"),
                     help="print a markdown table of two bench_pipeline.json records instead")
     a = ap.parse_args()
@@ -204,7 +241,7 @@ def main() -> None:
         ap.error("--runs must be >= 1")
     if a.compare:
         return compare(*a.compare)
-    (imports if a.imports else pipeline)(a)
+    (imports if a.imports else dag if a.dag else pipeline)(a)
 
 
 if __name__ == "__main__":

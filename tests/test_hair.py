@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -207,6 +208,21 @@ def test_stage_on_long_hair(long_hair_case):
     from hifihead.score.texture import ciede2000, linear_rgb_to_lab
     de = ciede2000(linear_rgb_to_lab(np.asarray(doc["colour"]["linear"])), linear_rgb_to_lab(h.hair.colour_linear))
     assert de < 12
+
+
+def test_stage_from_the_head_folder(long_hair_case):
+    """A complete-head folder (head.ply = the rig's neutral.ply) gives the rig folder's hair:
+    the workflow runs hair beside the rig."""
+    tmp, _, _ = long_hair_case
+    head = tmp / "head"
+    head.mkdir(exist_ok=True)
+    shutil.copyfile(tmp / "rig" / "neutral.ply", head / "head.ply")
+    (head / "head.json").write_text('{"format": "hifihead.head/1"}')
+    res = CliRunner().invoke(cli, ["hair", "--model", ict_dir(), str(tmp / "views"), str(head), "--out", str(tmp / "hair_h"),
+                                   "--library", str(tmp / "lib"), "--resolution", "128"])
+    assert res.exit_code == 0, res.output
+    a, b = np.load(tmp / "hair" / "hair.npz"), np.load(tmp / "hair_h" / "hair.npz")
+    assert len(a["vertices"]) > 0 and all(np.array_equal(a[k], b[k]) for k in a.files)
 
 
 def test_stage_bald_fallbacks(long_hair_case, tmp_path):

@@ -26,7 +26,9 @@ FORMAT = "hifihead.hair/1"
 @click.option("--seed", type=int, default=0, show_default=True)
 def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, force_style, seed) -> None:
     """Estimate the hair of the person in VIEWS (a select-frames folder) and fit a library
-    style to RIG's neutral head (RIG: a rig folder with rig.json and neutral.ply).
+    style to RIG's neutral head (RIG: a rig folder with rig.json and neutral.ply, or a
+    complete-head folder with head.json and head.ply: the same mesh, so that the workflow runs
+    hair beside the rig).
 
     Per view a hair mask (MediaPipe selfie segmentation, the face's skin colour, the fitted
     head and depth); from them the hairline height, length class, volume, tie (ponytail /
@@ -50,11 +52,12 @@ def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, forc
 
     t0 = time.perf_counter()
     model = package.load(model_dir)
-    rig_json = rig / "rig.json"
-    artefacts.read_json(rig_json)
-    mesh = artefacts.read_ply(rig / "neutral.ply")
+    doc, ply = ("head.json", "head.ply") if (rig / "head.json").is_file() and not (rig / "rig.json").is_file() \
+        else ("rig.json", "neutral.ply")
+    artefacts.read_json(rig / doc)
+    mesh = artefacts.read_ply(rig / ply)
     if len(mesh["vertices"]) != model.n_vertices:
-        raise InputError(rig / "neutral.ply", f"{len(mesh['vertices'])} vertices, the model has {model.n_vertices}")
+        raise InputError(rig / ply, f"{len(mesh['vertices'])} vertices, the model has {model.n_vertices}")
     optimize_dir = optimize_dir or rig.parent / "optimize"
     opt = artefacts.read_json(optimize_dir / "optimize.json", "hifihead.optimize/1")
     tris, parts, skin_t, lm_idx = library.model_head(model)
