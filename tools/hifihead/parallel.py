@@ -1,11 +1,17 @@
-"""Process pools for the stages that fan work out over frames (simulator, landmark detection)."""
+"""Process pools for the stages that fan work out over frames (simulator, landmark detection),
+and a one-thread read-ahead for the stages that stream frames (ingest)."""
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import sys
-from concurrent.futures import ProcessPoolExecutor
-from typing import Any, Callable
+from collections import deque
+from collections.abc import Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from typing import Any, Callable, TypeVar
+
+T = TypeVar("T")
+R = TypeVar("R")
 
 # Libraries whose worker threads make a later fork() unsafe: a child forked while one of their
 # threads holds a malloc or OpenMP lock inherits it locked (seen as "malloc(): unaligned tcache
@@ -27,3 +33,22 @@ def process_pool(workers: int, initializer: Callable[..., Any] | None = None,
     """A ProcessPoolExecutor of ``workers`` processes using :func:`start_method`."""
     return ProcessPoolExecutor(workers, mp_context=mp.get_context(start_method()),
                                initializer=initializer, initargs=initargs)
+
+
+def read_ahead(fn: Callable[[T], R], items: Iterable[T], ahead: int = 2) -> Iterator[R]:
+    """``map(fn, items)`` with ``fn`` running in one background thread up to ``ahead`` items
+    before the consumer: reading and decoding frame i + 1 overlaps the writing of frame i
+    (both release the GIL in their C libraries). Results come in order; an exception of
+    ``fn`` is raised where its result would have been; memory stays at ``ahead`` results."""
+    with ThreadPoolExecutor(1) as pool:
+        pending: deque = deque()
+        try:
+            for item in items:
+                pending.append(pool.submit(fn, item))
+                if len(pending) > ahead:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for f in pending:
+                f.cancel()

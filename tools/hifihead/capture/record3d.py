@@ -22,6 +22,7 @@ import re
 import zipfile
 import zlib
 from collections.abc import Iterable
+from contextlib import closing
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +32,7 @@ import numpy as np
 
 from .. import artefacts
 from ..errors import InputError
+from ..parallel import read_ahead
 from ..progress import progress
 from .camera import Intrinsics
 from .folder import MANIFEST, CaptureWriter
@@ -87,9 +89,11 @@ def convert(paths: list[Path], out: Path, rotation_to_upright: int | None) -> Pa
         source = {"kind": NAME, "path": str(path), "camera": camera}
         with CaptureWriter(out, source=source, mode="video") as w:
             w.set_cameras(color_K, color_K.scaled(*depth_size), rotation_to_upright=rotation)
-            for n, t in progress(zip(indices, times), desc="ingesting frames", total=len(indices)):
-                color, depth, conf = _read_frame(zf, path, n, depth_size, n in has_conf)
-                w.add_frame(color, depth, t, source=f"{path}:rgbd/{n}.jpg", confidence=conf)
+            # the archive is read by the read-ahead thread only, the folder written by this one
+            with closing(read_ahead(lambda n: _read_frame(zf, path, n, depth_size, n in has_conf), indices)) as frames:
+                for n, t, (color, depth, conf) in progress(zip(indices, times, frames), desc="ingesting frames",
+                                                           total=len(indices)):
+                    w.add_frame(color, depth, t, source=f"{path}:rgbd/{n}.jpg", confidence=conf)
             w.finish()
     return out / MANIFEST
 

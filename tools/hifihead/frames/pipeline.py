@@ -6,6 +6,7 @@ See ``stages/select_frames.py`` for the output folder layout.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -151,12 +152,19 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
     views: dict[int, View] = {}
     registration = cap.manifest["depth"]["registration"]
     d2c = registration.get("depth_to_color")
-    for f in progress([f for f in frames if f.kept], desc="depth"):
-        raw = cap.depth(f.index)
-        d, dK = register_to_color(raw, cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index), rot,
-                                  None if d2c is None else np.asarray(d2c).reshape(4, 4))
-        d = preprocess(d, settings.depth)
-        views[f.index] = View(f, color_K[f.index], d, dK, lift(f.landmarks.points, d, dK, color_K[f.index]))
+    d2c = None if d2c is None else np.asarray(d2c).reshape(4, 4)
+
+    def clean_depth(f: FrameInfo):
+        d, dK = register_to_color(cap.depth(f.index), cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index),
+                                  rot, d2c)
+        return f, preprocess(d, settings.depth), dK
+
+    kept = [f for f in frames if f.kept]
+    # threads: the EXR decode and OpenCV's filters release the GIL (each frame on its own,
+    # the same result in any order)
+    with ThreadPoolExecutor(max(1, min(2, workers or settings.workers))) as pool:
+        for f, d, dK in progress(pool.map(clean_depth, kept), desc="depth", total=len(kept)):
+            views[f.index] = View(f, color_K[f.index], d, dK, lift(f.landmarks.points, d, dK, color_K[f.index]))
     timings["depth"] = time.perf_counter() - t
 
     # 4. selection
