@@ -35,7 +35,7 @@ def test_stage_modules_import_no_heavy_library():
 
 @pytest.mark.parametrize("module, absent", [
     ("hifihead.frames.pipeline", ("open3d", "torch")),       # select-frames: umeyama, not the ICP surface
-    ("hifihead.texture.pipeline", ("open3d",)),
+    ("hifihead.texture.pipeline", ("open3d", "torch")),
     ("hifihead.head.pipeline", ("open3d", "torch")),
 ])
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
@@ -46,6 +46,14 @@ def test_stage_libraries_skip_what_they_do_not_use(module, absent):
 def test_hair_shading_needs_no_torch():
     code = ("import numpy as np\nfrom hifihead.hair.estimate import irradiance\n"
             "irradiance(np.array([[0.0, 0.0, 1.0]]), np.eye(9, 3))")
+    assert "torch" not in _loaded_after(code)
+
+
+def test_regional_fit_needs_no_torch():
+    # the de-lighting's SH basis and the bases' float16 GEMV in numpy/OpenCV (torch: ~1.2 s)
+    code = ("import numpy as np\nfrom hifihead.texture.delight import irradiance\nfrom hifihead.texture import regional\n"
+            "from hifihead.texture.pipeline import single_threaded\n"
+            "with single_threaded():\n    irradiance(np.array([[0.0, 0.0, 1.0]]), np.eye(3, 9).reshape(-1))")
     assert "torch" not in _loaded_after(code)
 
 

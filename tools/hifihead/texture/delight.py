@@ -5,7 +5,7 @@ Reflectance Synthesis", first step).
 Per view and texel of UV tile 0 (``fitting.texture_init``): the texel's surface point and
 normal in the camera (optimize's mesh and model -> camera pose), visibility by the z-buffer,
 colour sampled from the linear image, quality weight = cos(normal, view ray). The shading is
-optimize's model: irradiance = sum_k sh_k H_k(n) with the same basis (``render.deferred
+optimize's model: irradiance = sum_k sh_k H_k(n) with the same basis (``render.sh
 .sh_basis``) and the per-view 27 SH values, so albedo = colour / irradiance. Texels seen at
 a grazing angle (cos < ``min_cos``), in an attached shadow (irradiance of any channel below
 ``shadow`` x that channel's median in the view) or with an implausible de-lit value (> 1.2 in
@@ -51,12 +51,10 @@ class DelitTexture:
 def irradiance(normals: np.ndarray, sh27: np.ndarray) -> np.ndarray:
     """(..., 3) unit camera-frame normals, 27 SH values (R's 9, G's 9, B's 9) -> (..., 3)
     irradiance of optimize's shading model."""
-    import torch
-
-    from ..render.deferred import sh_basis
+    from ..render.sh import sh_basis      # numpy, the same numbers as render.deferred's torch twin
 
     sh = np.asarray(sh27, np.float64).reshape(3, 9).T                            # (9, 3)
-    h = sh_basis(torch.from_numpy(np.ascontiguousarray(normals, np.float64))).numpy()
+    h = sh_basis(np.ascontiguousarray(normals, np.float64))
     return (h @ sh).astype(np.float32)
 
 

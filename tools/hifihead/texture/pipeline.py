@@ -52,20 +52,13 @@ def check_bases(bases: tb.RegionalBases, model: package.MorphableModel, root: Pa
 
 @contextlib.contextmanager
 def single_threaded():
-    """One BLAS and one torch thread: every array here is small or tall and skinny, and on a
-    loaded 2-core machine worker threads only spin (measured: the de-lit unwrap 22.9 s wall /
-    3.0 s CPU with the default threads, 8.6 s / 1.0 s with one)."""
-    import torch
-
+    """One BLAS thread: every array here is small or tall and skinny, and on a loaded 2-core
+    machine worker threads only spin (measured: the de-lit unwrap 22.9 s wall / 3.0 s CPU with
+    the default threads, 8.6 s / 1.0 s with one). The stage imports no torch."""
     from ..fitting.init_pipeline import _one_blas_thread
 
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        with _one_blas_thread():
-            yield
-    finally:
-        torch.set_num_threads(n)
+    with _one_blas_thread():
+        yield
 
 
 def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path,

@@ -18,7 +18,6 @@ only and is precomputed with them (``tv_normal_matrix``), so a fit costs one
 
 from __future__ import annotations
 
-import warnings
 
 import numpy as np
 
@@ -198,7 +197,7 @@ def feather_borders(bases, coeffs: dict[str, np.ndarray], sigma: float = FEATHER
 
 
 def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | None = None,
-               weight: np.ndarray | None = None, rows_per_chunk: int = 1 << 19,
+               weight: np.ndarray | None = None, rows_per_chunk: int = 1 << 12,
                feather: float = FEATHER_SIGMA) -> tuple[np.ndarray, np.ndarray]:
     """High-resolution maps of regional coefficients: albedo (hi, hi, 3) float32 linear RGB
     and unit tangent-space normals (hi, hi, 3) float32; texels off the charts hold their
@@ -206,7 +205,7 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | Non
     (``feather_borders`` with sigma ``feather``, a fraction of the tile; 0 = the bases' output as it is).
     With the fit's target ``albedo_lo`` and ``weight``, the albedo gets the per-region smooth
     residual (``residual_correction``)."""
-    import torch
+    import cv2
 
     h = bases.hi
     albedo = np.zeros((h * h, 3), np.float32)
@@ -218,15 +217,14 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | Non
             raise ValueError(f"region {name}: {c.shape} coefficients for {bases.basis[k].shape[1]} modes")
         start = 3 * n_lo
         x = bases.mean[k][start:].copy()
-        # the float16 modes straight into torch's half GEMV (float32 accumulation): casting
-        # them to float32 first costs 4x the time of the product
-        ch = torch.from_numpy(c).half()
+        # the float16 modes cast to float32 in chunks that stay in the cache (OpenCV's SIMD
+        # cast, exact), then float32 GEMV: as fast as torch's half GEMV was, without torch's
+        # import (1-2 s of this stage's start-up); the product rounded to float16 as that GEMV's
+        # was (torch's rounding differs in 8 % of the values by one float16 step: docs/benchmarks.md)
         for a in range(0, len(x), rows_per_chunk):
             b = min(a + rows_per_chunk, len(x))
-            with warnings.catch_warnings():             # read-only memmap: torch only reads it
-                warnings.simplefilter("ignore", UserWarning)
-                m = torch.from_numpy(np.asarray(bases.basis[k][start + a:start + b]))
-            x[a:b] += (m @ ch).float().numpy()
+            m = cv2.multiply(np.asarray(bases.basis[k][start + a:start + b]), 1.0, dtype=cv2.CV_32F)
+            x[a:b] += (m @ c).astype(np.float16)
         albedo[ih] = x[:3 * len(ih)].reshape(-1, 3)
         normal[ih] = x[3 * len(ih):].reshape(-1, 3)
     if feather > 0:
