@@ -7,8 +7,8 @@ each holding stage folders (capture, views, fit-init, ...). Every file of every 
 present in both is compared, in this order of strictness:
 
 - bytes: identical files;
-- JSON: equal documents once what differs between runs by nature is removed (``timings``,
-  ``inputs``, any key ending in ``_s`` under them, and strings that are paths of the two trees);
+- JSON: equal documents once what differs between runs by nature is removed (``timings*``,
+  ``inputs``, and the two trees' paths in strings);
 - pixels: EXR, PNG and JPEG files whose decoded pixels are identical (an encoder setting
   such as the EXR compression changes the bytes, not the image);
 - numbers: .npy/.npz arrays, PLY vertex positions: identical values.
@@ -32,7 +32,7 @@ VOLATILE = {"timings", "inputs", "timing", "started", "finished", "host"}
 def _clean(doc, roots: tuple[str, ...]):
     """A JSON document without run-specific values (timings, inputs, the trees' paths)."""
     if isinstance(doc, dict):
-        return {k: _clean(v, roots) for k, v in doc.items() if k not in VOLATILE}
+        return {k: _clean(v, roots) for k, v in doc.items() if k not in VOLATILE and not k.startswith("timings")}
     if isinstance(doc, list):
         return [_clean(v, roots) for v in doc]
     if isinstance(doc, str):

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
-HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas")
+HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash")
 STAGES = ("ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps", "complete_head",
           "rig", "hair", "export")
 
@@ -63,3 +63,23 @@ def test_open3d_comes_without_its_ml_package():
     assert "open3d" in loaded and "sklearn" not in loaded and "pandas" not in loaded, loaded
     # ... and leaves the real package importable afterwards
     assert "sklearn" in _loaded_after("from hifihead.o3d import o3d\nimport open3d.ml\nassert open3d.ml.datasets")
+
+
+def test_open3d_comes_without_its_plotly_viewer():
+    # hifihead.o3d holds back open3d.visualization.draw_plotly (Dash + Plotly); its functions
+    # load the real module when called
+    loaded = _loaded_after("from hifihead.o3d import o3d\nassert callable(o3d.visualization.draw_plotly)\n"
+                           "import importlib.util\nassert importlib.util.find_spec('open3d.visualization.draw_plotly')")
+    assert "open3d" in loaded and "dash" not in loaded, loaded
+
+
+def test_mediapipe_comes_without_matplotlib():
+    # hifihead.mp holds back matplotlib (MediaPipe's drawing utilities import pyplot); the
+    # segmentation and face mesh work, and the real matplotlib stays importable
+    code = ("import numpy as np\nfrom hifihead.mp import mp\n"
+            "s = mp.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0)\n"
+            "assert s.process(np.zeros((64, 64, 3), np.uint8)).segmentation_mask.shape == (64, 64)\n"
+            "f = mp.solutions.face_mesh.FaceMesh(static_image_mode=True)\nf.process(np.zeros((64, 64, 3), np.uint8))")
+    loaded = _loaded_after(code)
+    assert "mediapipe" in loaded and "matplotlib" not in loaded, loaded
+    assert "matplotlib" in _loaded_after("from hifihead.mp import mp\nimport matplotlib.pyplot as plt\nassert plt.figure")

@@ -128,7 +128,7 @@ class MediaPipeFaceMesh:
         import warnings
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            import mediapipe as mp
+            from ..mp import mp
         self.version = mp.__version__
         self.max_side = max_side
         self._mesh = mp.solutions.face_mesh.FaceMesh(

@@ -132,7 +132,7 @@ class PersonSegmenter:
     """MediaPipe selfie segmentation (person vs background), the model shipped in the wheel."""
 
     def __init__(self):
-        import mediapipe as mp
+        from ..mp import mp
         self._seg = mp.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0)
 
     def __call__(self, color: np.ndarray) -> np.ndarray:
