@@ -42,6 +42,7 @@ import argparse
 import json
 import os
 import re
+import shlex
 import shutil
 import statistics
 import subprocess
@@ -140,8 +141,9 @@ def dag(a) -> None:
     runs = []
     for i in range(a.runs):
         shutil.rmtree(results / a.capture, ignore_errors=True)
-        dry = measure_command([*cmd[:1], "-n", *cmd[1:]], cwd=REPO)
-        m = measure_command(cmd, cwd=REPO)
+        quiet = " > /dev/null 2>&1"     # Snakemake's job listing; its logs: logs/CAPTURE/*.log
+        dry = measure_command(["bash", "-c", shlex.join([cmd[0], "-n", *cmd[1:]]) + quiet], cwd=REPO)
+        m = measure_command(["bash", "-c", shlex.join(cmd) + quiet], cwd=REPO)
         if m.returncode != 0 or dry.returncode != 0:
             sys.exit(f"snakemake failed ({m.returncode}): {' '.join(cmd)}")
         runs.append({"wall_s": m.wall_s, "cpu_s": m.cpu_s, "rss_mb": m.rss_mb, "load": m.load,
