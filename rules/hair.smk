@@ -1,6 +1,7 @@
 # Hair: the library of styles the project generates itself ('hifihead model build-hair' on
 # the model's mean head) and, per capture, the style chosen and fitted from the selected
-# views ('hifihead hair', on the rig's neutral head with optimize's poses and lighting).
+# views ('hifihead hair', on the completed head (= the rig's neutral) with optimize's poses and
+# lighting, so that it runs beside the rig).
 # config.yaml: hair. The export takes the hair as a separate mesh.
 
 HAIR = config.get("hair", {}) or {}
