@@ -1,6 +1,7 @@
 # Hair: the library of styles the project generates itself ('hifihead model build-hair' on
 # the model's mean head) and, per capture, the style chosen and fitted from the selected
-# views ('hifihead hair', on the rig's neutral head with optimize's poses and lighting).
+# views ('hifihead hair', on the completed head (= the rig's neutral) with optimize's poses and
+# lighting, so that it runs beside the rig).
 # config.yaml: hair. The export takes the hair as a separate mesh.
 
 HAIR = config.get("hair", {}) or {}
@@ -33,7 +34,8 @@ rule hair_library:
 rule hair:
     input:
         views=rules.select_frames.output.views,
-        rig=rules.rig.output.rig,
+        # the completed head (= the rig's neutral.ply), so that hair runs beside the rig
+        head=rules.complete_head.output.head,
         optimize=rules.optimize.output.fit,
         library=HAIR_LIBRARY,
         model=MODEL_DIR,
@@ -53,6 +55,6 @@ rule hair:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{params.hifihead} hair {input.views:q} {input.rig:q} --out {output.hair:q} --optimize {input.optimize:q} "
+        "{params.hifihead} hair {input.views:q} {input.head:q} --out {output.hair:q} --optimize {input.optimize:q} "
         "--library {input.library:q} --model {input.model:q} --resolution {params.resolution} "
         "--seed {params.seed} > {log:q} 2>&1"
