@@ -80,6 +80,7 @@ optimize:
     enabled: true          # false (or hifihead optimize --no-vertex-refine) keeps the basis shape
     smooth: 30.0           # thin-plate weight of the offset (h in mm)
     ridge: 0.3             # weight of |h|^2: holds the offset where the depth says little
+    move_views: true       # a rigid correction of every view but the front, solved with the offset
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)
   depth_noise_reference_mm: 0.4   # views noisier than this (estimated from their depth) count reference / sigma
   facial_hair: true        # beard/moustache pixels left out of the depth and RGB losses

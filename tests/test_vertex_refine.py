@@ -100,11 +100,39 @@ def test_noise_is_not_amplified(ict_model, tmp_path):
     views, poses, truth = _scene(ict_model, tmp_path, c, None, noise_mm=0.3, seed=1)
     clean = VR.refine(ict_model, tmp_path, views, poses, 0, c, [0.3] * 4, S.VertexRefine(), 0.4)
     err = _face_error_mm(ict_model, ict_model.shape(c) + clean.offset, truth)
-    # achieved (defaults): 0.016 mm mean, 0.034 p90 (the depth's own noise: 0.3 mm)
+    # achieved (defaults): 0.017 mm mean, 0.035 p90 (the depth's own noise: 0.3 mm)
     assert err.mean() < 0.05 and np.percentile(err, 90) < 0.1, (err.mean(), np.percentile(err, 90))
     noisy = VR.refine(ict_model, tmp_path, views, poses, 0, c, [1.2] * 4, S.VertexRefine(), 0.4)
     assert noisy.info["view_weights"]["front"] == pytest.approx((0.4 / 1.2) ** 2)
     assert noisy.info["offset_mm"]["mean_abs"] < clean.info["offset_mm"]["mean_abs"]
+
+
+def test_a_misplaced_view_is_corrected(ict_model, tmp_path):
+    """The left view's pose off by 0.6 deg about the model origin and 0.5 mm (the size by which
+    optimize's relative poses are off on the test heads): with the joint view corrections the
+    refinement puts the view back and the face stays the (exact) basis shape; without them the
+    misplaced depth bends the face."""
+    from hifihead.register import rigid
+
+    c = _coefficients(ict_model)
+    views, poses, truth = _scene(ict_model, tmp_path, c, None)
+    wrong = poses.copy()
+    delta = np.eye(4)
+    delta[:3, :3] = rigid.rodrigues(np.radians([0.2, 0.55, 0.1]))
+    delta[:3, 3] = [0.4e-3, -0.3e-3, 0.1e-3]
+    wrong[1] = poses[1] @ delta                 # about the model origin (inside the head)
+    moved = VR.refine(ict_model, tmp_path, views, wrong, 0, c, [0.2] * 4, S.VertexRefine(), 0.4)
+    fixed = VR.refine(ict_model, tmp_path, views, wrong, 0, c, [0.2] * 4, S.VertexRefine(move_views=False), 0.4)
+    base = ict_model.shape(c)
+    e_moved = _face_error_mm(ict_model, base + moved.offset, truth)
+    e_fixed = _face_error_mm(ict_model, base + fixed.offset, truth)
+    # achieved: 0.004 mm mean with the corrections, 0.114 without; the left view's correction
+    # 0.594 deg against the 0.594 deg it was turned (the others < 0.001 deg)
+    assert e_moved.mean() < 0.01 and e_fixed.mean() > 3 * e_moved.mean(), (e_moved.mean(), e_fixed.mean())
+    corr = moved.info["view_corrections"]
+    assert corr["left"]["rotation_deg"] == pytest.approx(rigid.rotation_angle_deg(delta), abs=0.05)
+    assert corr["right"]["rotation_deg"] < 0.03 and corr["up"]["rotation_deg"] < 0.03
+    assert fixed.info["view_corrections"] == {}
 
 
 def test_optimize_writes_the_offset_under_the_neutral(ict_model, ict_model_dir, tmp_path, run_cli):

@@ -69,6 +69,8 @@ class VertexRefine:
     max_distance_mm: float = 3.0         # pairs farther apart do not count
     crop_mm: float = 10.0                # depth kept within this of the placed face
     cg_tolerance: float = 1e-6           # relative residual of each linear solve
+    move_views: bool = True              # solve a rigid correction of every view but the front, jointly
+    pose_ridge: float = 1.0              # weight of |correction|^2 (rad^2, mm^2), > 0: conditioning only
 
 
 @dataclass
@@ -240,7 +242,7 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
                          "the other values > 0; facial_hair_margin >= 0")
     vr = s.vertex_refine
     if vr.iterations < 1 or vr.smooth < 0 or vr.ridge < 0 or vr.l1_delta_mm <= 0 or vr.reverse_weight < 0 \
-            or vr.voxel_mm <= 0 or vr.max_distance_mm <= 0 or vr.crop_mm <= 0:
+            or vr.voxel_mm <= 0 or vr.max_distance_mm <= 0 or vr.crop_mm <= 0 or vr.pose_ridge <= 0:
         raise ValueError("vertex_refine: iterations >= 1, smooth, ridge, reverse_weight >= 0; the other values > 0")
     if s.depth_norm not in ("l1", "l2"):
         raise ValueError(f"depth_norm: expected l1 or l2, got {s.depth_norm!r}")

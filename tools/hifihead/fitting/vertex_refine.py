@@ -18,6 +18,12 @@ Laplacian (h_i minus the mean of its neighbours): a thin-plate prior on the offs
 the shape, so the basis shape's own curvature costs nothing. Vertices outside the refined set
 are held at zero (Dirichlet), so the offset fades smoothly into the rest of the head.
 
+Every view but the front one also gets a rigid correction (``move_views``), solved jointly
+with h: optimize's relative poses were fitted with the basis shape, whose misfit they partly
+absorb (on the seed-5000 test heads they are off by 0.1-0.7 deg / 0.1-0.7 mm against the
+truth), so their depth disagrees by a few tenths of a millimetre where the views overlap; the
+samples and surface of view g move by the twist (w_g, t_g), linearised about the face centre.
+
 The result is an identity offset: ``mesh = model.shape(identity) + offset`` (same topology),
 under which the rig adds its blendshapes; optimize writes it into mesh.ply and as
 ``identity_offset.npy`` (N, 3) float32, model coordinates, metres.
@@ -31,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 from scipy import sparse
-from scipy.sparse.linalg import cg
+from scipy.sparse.linalg import LinearOperator, cg
 
 from ..geometry import vertex_normals
 from ..head.complete import graph_laplacian
@@ -40,6 +46,7 @@ from ..register import rigid
 from ..register.surface import Surface, boundary_edge_mask, boundary_vertex_mask, submesh
 from . import depth_refine
 from . import depth_surface as DS
+from . import surface_fit as SF
 from .settings import VertexRefine
 
 SKIN_PARTS = ("face", "head_neck")
@@ -86,45 +93,95 @@ def _rows(n: int, cols: np.ndarray, vals: np.ndarray, size: int) -> sparse.csr_m
 
 
 def solve(base: np.ndarray, normals: np.ndarray, triangles: np.ndarray, Q: sparse.spmatrix,
-          points: np.ndarray, point_normals: np.ndarray, point_weights: np.ndarray,
-          data: Surface, data_weights: np.ndarray, s: VertexRefine) -> tuple[np.ndarray, dict]:
+          target: SF.Target, point_weights: np.ndarray, group_weights: np.ndarray,
+          s: VertexRefine) -> tuple[np.ndarray, np.ndarray, dict]:
     """Normal offsets h (n,) metres of the surface ``base`` (n, 3) with unit ``normals`` (n, 3)
-    and ``triangles`` (F, 3) into it, fitted to depth samples ``points`` (M, 3) / unit
-    ``point_normals`` (M, 3) / ``point_weights`` (M,) and to the depth surface ``data`` (its
-    triangles weighted by ``data_weights`` (F_data,)), all in one frame; ``Q`` (n, n) the
-    smoothness form. Units inside: mm."""
+    and ``triangles`` (F, 3) into it, fitted to the grouped depth ``target`` (samples ``points``
+    (M, 3) / unit ``normals`` / ``group`` (M,), one surface per group), the samples weighted
+    by ``point_weights`` (M,), each group's surface by ``group_weights`` (G,); ``Q`` (n, n) the
+    smoothness form; all in one frame. With ``s.move_views`` every group but group 0 (the
+    front view) gets a rigid correction, solved jointly with h: the views' poses were fitted
+    with the basis shape, whose misfit they partly absorbed. Returns h, the corrections
+    (G, 4, 4) and diagnostics. Units inside: mm (rotations in radians)."""
     n = len(base)
+    G0, Gn0 = np.asarray(target.points, np.float64), np.asarray(target.normals, np.float64)
+    grp = np.zeros(len(G0), np.int64) if target.group is None else np.asarray(target.group, np.int64)
+    ng = len(target.surfaces)
+    free = ng - 1 if s.move_views else 0
+    npar = n + 6 * free
+    D = np.tile(np.eye(4), (ng, 1, 1))
+    o = base.mean(axis=0)
     h = np.zeros(n)
     boundary = boundary_edge_mask(triangles)
     delta = s.l1_delta_mm
-    reg = s.smooth * Q + s.ridge * sparse.identity(n)
+    reg = sparse.block_diag([s.smooth * Q + s.ridge * sparse.identity(n),
+                             s.pose_ridge * sparse.identity(6 * free)]).tocsr() if free else \
+        (s.smooth * Q + s.ridge * sparse.identity(n)).tocsr()
     history, pairs = [], {}
     for _ in range(s.iterations):
         X = base + h[:, None] * 1e-3 * normals
+        G = np.einsum("mij,mj->mi", D[grp, :3, :3], G0) + D[grp, :3, 3]
+        Gn = np.einsum("mij,mj->mi", D[grp, :3, :3], Gn0)
         # depth sample -> model
-        c = Surface(X, triangles, boundary_edge=boundary).closest(points)
+        c = Surface(X, triangles, boundary_edge=boundary).closest(G)
         ok = (c.distance <= s.max_distance_mm * 1e-3) & ~c.on_boundary
         tri = triangles[c.triangle[ok]]
-        ns = point_normals[ok] * np.sign((point_normals[ok] * c.normal[ok]).sum(1, keepdims=True) + 1e-12)
-        r1 = 1e3 * ((c.points[ok] - points[ok]) * ns).sum(1)
-        J1 = _rows(len(tri), tri, c.bary[ok] * np.einsum("md,mjd->mj", ns, normals[tri]), n)
+        ns = Gn[ok] * np.sign((Gn[ok] * c.normal[ok]).sum(1, keepdims=True) + 1e-12)
+        r1 = 1e3 * ((c.points[ok] - G[ok]) * ns).sum(1)
+        J1 = _rows(len(tri), tri, c.bary[ok] * np.einsum("md,mjd->mj", ns, normals[tri]), npar)
         w1 = point_weights[ok] * delta / np.sqrt(r1 ** 2 + delta ** 2)
-        # model vertex -> depth
-        cd = data.closest(X)
-        ok2 = (cd.distance <= s.max_distance_mm * 1e-3) & ~cd.on_boundary
-        r2 = 1e3 * ((X[ok2] - cd.points[ok2]) * cd.normal[ok2]).sum(1)
+        # model vertex -> depth, each view's surface where its correction puts it
+        dist2, q2, n2, bnd2, g2 = SF._closest_over_groups(target.surfaces, D, X)
+        ok2 = (dist2 <= s.max_distance_mm * 1e-3) & ~bnd2
+        r2 = 1e3 * ((X[ok2] - q2[ok2]) * n2[ok2]).sum(1)
         idx = np.flatnonzero(ok2)
-        J2 = _rows(len(idx), idx[:, None], (cd.normal[ok2] * normals[ok2]).sum(1, keepdims=True), n)
-        w2 = s.reverse_weight * data_weights[cd.triangle[ok2]] * delta / np.sqrt(r2 ** 2 + delta ** 2)
+        J2 = _rows(len(idx), idx[:, None], (n2[ok2] * normals[ok2]).sum(1, keepdims=True), npar)
+        w2 = s.reverse_weight * group_weights[g2[ok2]] * delta / np.sqrt(r2 ** 2 + delta ** 2)
+        if free:
+            # a depth point of group g moves with its correction: d r = -((q - o) x n) . w - n . t
+            J1 = J1 + _pose_rows(G[ok], ns, grp[ok], o, n, npar)
+            J2 = J2 + _pose_rows(q2[ok2], n2[ok2], g2[ok2], o, n, npar)
         history.append(float(np.abs(r1).mean()) if len(r1) else float("nan"))
         pairs = {"samples_to_model": int(ok.sum()), "model_to_depth": int(ok2.sum())}
-        # r(h') = r + J (h' - h): minimise sum w r(h')^2 + h'^T reg h'
+        # r(x') = r + J (x' - x), x = (h, 0): minimise sum w r(x')^2 + x'^T reg x'
+        x = np.concatenate([h, np.zeros(6 * free)])
         A = (J1.T @ sparse.diags(w1) @ J1 + J2.T @ sparse.diags(w2) @ J2 + reg).tocsr()
-        b = J1.T @ (w1 * (J1 @ h - r1)) + J2.T @ (w2 * (J2 @ h - r2))
-        # SPD and diagonally dominated by the data: Jacobi-preconditioned CG from the last h
-        # converges in tens of steps (a sparse LU of the thin-plate system takes ~20x longer)
-        h, _ = cg(A, b, x0=h, rtol=s.cg_tolerance, maxiter=2000, M=sparse.diags(1.0 / A.diagonal()))
-    return h * 1e-3, {"mean_abs_mm_history": history, "pairs": pairs}
+        b = J1.T @ (w1 * (J1 @ x - r1)) + J2.T @ (w2 * (J2 @ x - r2))
+        # SPD, the offsets' block diagonally dominated by the data: CG from the last h converges
+        # in tens of steps (a sparse LU of the thin-plate system takes ~20x longer), preconditioned
+        # by the diagonal there and by the exact 6x6 block of each view's correction
+        x, _ = cg(A, b, x0=x, rtol=s.cg_tolerance, maxiter=2000, M=_preconditioner(A, n, free))
+        h = x[:n]
+        for g in range(1, free + 1):
+            w = x[n + 6 * (g - 1):n + 6 * g]
+            D[g] = SF._twist(np.concatenate([w[:3], 1e-3 * w[3:]]), o) @ D[g]
+    return h * 1e-3, D, {"mean_abs_mm_history": history, "pairs": pairs}
+
+
+def _pose_rows(q: np.ndarray, nrm: np.ndarray, group: np.ndarray, o: np.ndarray, n: int,
+               npar: int) -> sparse.csr_matrix:
+    """(m, npar) Jacobian of point-to-plane residuals (mm) at depth points ``q`` (m, 3, metres)
+    with normals ``nrm`` in ``group`` (m,) wrt the corrections (rotation about ``o``, rad;
+    translation, mm) of groups 1.. at columns n + 6 (g - 1) ...; group 0 rows stay empty."""
+    rows = np.flatnonzero(group > 0)
+    vals = np.hstack([-np.cross(1e3 * (q[rows] - o), nrm[rows]), -nrm[rows]])
+    cols = n + 6 * (group[rows] - 1)[:, None] + np.arange(6)
+    return sparse.csr_matrix((vals.ravel(), (np.repeat(rows, 6), cols.ravel())), shape=(len(q), npar))
+
+
+def _preconditioner(A: sparse.csr_matrix, n: int, free: int) -> LinearOperator:
+    """Jacobi on the first ``n`` unknowns, the inverse 6x6 diagonal blocks on the rest."""
+    d = 1.0 / A.diagonal()[:n]
+    blocks = [np.linalg.inv(A[n + 6 * g:n + 6 * g + 6, n + 6 * g:n + 6 * g + 6].toarray()) for g in range(free)]
+
+    def apply(r):
+        r = np.asarray(r).ravel()
+        out = np.empty_like(r)
+        out[:n] = d * r[:n]
+        for g, B in enumerate(blocks):
+            out[n + 6 * g:n + 6 * g + 6] = B @ r[n + 6 * g:n + 6 * g + 6]
+        return out
+    return LinearOperator(A.shape, matvec=apply)
 
 
 def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
@@ -151,20 +208,26 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     sig = np.array([x if x is not None and np.isfinite(x) else noise_reference_mm for x in sigma_mm], np.float64)
     view_w = np.minimum(1.0, (noise_reference_mm / np.maximum(sig, 1e-6)) ** 2)
     sample_w = target.weights * view_w[np.asarray(order)][target.group]
-    tri_view = np.repeat(np.arange(len(views)), [c["triangles"] for c in counts])
     t_data = time.perf_counter()
     Q = smoothness(skin, model.n_vertices, ids)
-    h, info = solve(placed, normals, tris, Q, target.points, target.normals, sample_w, Surface(V, F),
-                    view_w[tri_view], s)
+    h, D, info = solve(placed, normals, tris, Q, target, sample_w, view_w[np.asarray(order)], s)
     offset = np.zeros((model.n_vertices, 3))
     offset[ids] = h[:, None] * normals_model
     a = np.abs(h) * 1e3
     info.update({"vertices": int(len(ids)), "depth_samples": int(len(target.points)),
                  "view_weights": {v["group"]: float(w) for v, w in zip(views, view_w)},
+                 "view_corrections": {views[b]["group"]: {"rotation_deg": rigid.rotation_angle_deg(D[g]),
+                                                          "moves_face_mm": _moved_mm(D[g], placed)}
+                                      for g, b in enumerate(order) if g > 0 and s.move_views},
                  "offset_mm": {"mean_abs": float(a.mean()), "p90_abs": float(np.percentile(a, 90)),
                                "max_abs": float(a.max())},
                  "timings": {"fused_depth_s": t_data - t0, "solve_s": time.perf_counter() - t_data}})
     return VertexRefineResult(offset, info)
+
+
+def _moved_mm(D: np.ndarray, points: np.ndarray) -> float:
+    """Mean displacement (mm) of ``points`` (n, 3) under the rigid ``D`` (4, 4)."""
+    return float(1e3 * np.linalg.norm(rigid.apply(D, points) - points, axis=1).mean())
 
 
 def after_optimize(model: package.MorphableModel, views_dir: Path, vdoc: dict, crops: list, poses: np.ndarray,
