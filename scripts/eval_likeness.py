@@ -47,6 +47,7 @@ from hifihead.model import package  # noqa: E402
 from hifihead.score import likeness, reconstructions, stills  # noqa: E402
 from hifihead.synth import population  # noqa: E402
 from hifihead.synth.scene import head_from_subject  # noqa: E402
+from hifihead.synth.simulator import TRUEDEPTH_PORTRAIT  # noqa: E402
 
 OTHER_SESSION = 50000           # capture seed offset of the "other photo" of a test head
 PROBES = {"other-photo": "other photo of the person (sanity)", "truth": "ground truth, rendered (ceiling)",
@@ -91,6 +92,56 @@ def distractor_features(a, model, describer) -> tuple[list[likeness.FaceFeatures
             names.append(f"distractor-{key}")
     artefacts.write_npz(cache, **have)
     return feats, names
+
+
+def distractor_render_features(a, model, describer) -> list[likeness.FaceFeatures]:
+    """Still renders of the distractor heads (their own mesh + albedo, ``generic_head``,
+    frontal pose) and their features, cached: the gallery of the render-side ranking."""
+    root = a.out / "distractors"
+    cache = root / "render_features.npz"
+    have = dict(np.load(cache, allow_pickle=False)) if cache.exists() else {}
+    light, feats = stills.still_lighting(), []
+    for j in range(a.distractors):
+        key = f"{j:04d}"
+        if f"{key}/sface" not in have and f"{key}/none" not in have:
+            sub = root / "population" / "subjects" / key
+            v = artefacts.read_ply(sub / "mesh.ply")["vertices"].astype(np.float64)
+            head = stills.generic_head(model, v, artefacts.read_exr(sub / "albedo.exr")[..., :3], str(sub))
+            img = stills.still_render(head, stills.frontal_pose(head), TRUEDEPTH_PORTRAIT, light)
+            artefacts.write_image(root / "renders" / f"{key}.png", img)
+            f = describer.describe(img)
+            if f is None:
+                have[f"{key}/none"] = np.zeros(0)
+            else:
+                have.update({f"{key}/sface": f.sface, f"{key}/lbp": f.lbp, f"{key}/shape": f.shape,
+                             f"{key}/points": f.points})
+            if j % 20 == 19:
+                artefacts.write_npz(cache, **have)
+        if f"{key}/sface" in have:
+            feats.append(likeness.FaceFeatures(have[f"{key}/sface"], have[f"{key}/lbp"], have[f"{key}/shape"],
+                                               have[f"{key}/points"]))
+    artefacts.write_npz(cache, **have)
+    return feats
+
+
+def rank_renders(photo: likeness.FaceFeatures, probes: dict[str, reconstructions.Posed], describer,
+                 renders: list[likeness.FaceFeatures], spread: np.ndarray, save: Path) -> dict[str, dict]:
+    """The reverse ranking: the person's photo as the query, the gallery = this probe's render
+    (frontal pose) + the distractors' renders; the rank of the probe's render."""
+    light, out = stills.still_lighting(), {}
+    for name, posed in probes.items():
+        img = stills.still_render(posed.head, stills.frontal_pose(posed.head), TRUEDEPTH_PORTRAIT, light)
+        artefacts.write_image(save / f"{name}_frontal.png", img)
+        f = describer.describe(img)
+        if f is None:
+            out[name] = {"face_found": False}
+            continue
+        row = {"face_found": True}
+        for feat, d in likeness.distances(photo, likeness.Gallery.of([f] + renders), spread).items():
+            pct, top1 = likeness.rank(d, 0)
+            row[feat] = {"rank_pct": pct, "top1": top1}
+        out[name] = row
+    return out
 
 
 def test_heads(a) -> list[dict]:
@@ -138,7 +189,8 @@ def rank_images(images: dict[str, np.ndarray], describer, gallery: likeness.Gall
     return out
 
 
-def portrait(a, model, mean_albedo, describer, others: list[likeness.FaceFeatures], spread) -> dict:
+def portrait(a, model, mean_albedo, describer, others: list[likeness.FaceFeatures], spread,
+             renders: list[likeness.FaceFeatures], render_spread) -> dict:
     """The real portrait: its fit's renders ranked among the real photos of other people
     (--portrait-distractor) and every synthetic photo (``others``)."""
     views = artefacts.read_json(a.portrait / "views" / "views.json")
@@ -164,7 +216,31 @@ def portrait(a, model, mean_albedo, describer, others: list[likeness.FaceFeature
     for name, posed in probes.items():
         images[name] = stills.still_render(posed.head, posed.model_to_camera, K, light)
     rows = rank_images(images, describer, gallery, 0, spread, a.out / "probes" / "portrait")
-    return {"gallery_size": len(gallery.sface), "real_distractors": len(real), "probes": rows}
+    rev = rank_renders(own, probes, describer, renders, render_spread, a.out / "probes" / "portrait")
+    return {"gallery_size": len(gallery.sface), "real_distractors": len(real), "probes": rows, "reverse": rev}
+
+
+def summarise(per: dict[str, dict]) -> dict[str, dict]:
+    """Per probe over the heads: mean and median ranking %, top-1 rate per feature."""
+    summary = {}
+    for name in PROBES:
+        rows = [per[h][name] for h in per if name in per[h]]
+        if not rows:
+            continue
+        found = [r for r in rows if r["face_found"]]
+        s = {"heads": len(rows), "face_found": len(found)}
+        for feat in likeness.FEATURES:
+            # a render without a detectable face counts as ranked last
+            pct = [r[feat]["rank_pct"] if r["face_found"] else 100.0 for r in rows]
+            s[feat] = {"mean_rank_pct": float(np.mean(pct)), "median_rank_pct": float(np.median(pct)),
+                       "top1_rate": float(np.mean([r["face_found"] and r[feat]["top1"] for r in rows]))}
+        if len(rows) < len(per) and name != "optimize":
+            # a probe run on fewer heads: the default's numbers on those same heads, beside it
+            same = [per[h]["optimize"] for h in per if name in per[h] and "optimize" in per[h]]
+            s["optimize_on_the_same_heads"] = {feat: float(np.mean([r[feat]["rank_pct"] if r["face_found"] else 100.0
+                                                                    for r in same])) for feat in likeness.FEATURES}
+        summary[name] = s
+    return summary
 
 
 def main() -> None:
@@ -174,6 +250,7 @@ def main() -> None:
     ap.add_argument("--no-identity-fits", type=Path, default=None, help="HEAD/ optimize folders run with weights.identity=0")
     ap.add_argument("--model", type=Path, default=REPO / "models/ict")
     ap.add_argument("--albedo", type=Path, default=REPO / "models/albedo")
+    ap.add_argument("--heads", type=int, default=None, help="only the first N test heads")
     ap.add_argument("--distractors", type=int, default=240)
     ap.add_argument("--distractor-seed", type=int, default=7700)
     ap.add_argument("--out", type=Path, default=REPO / "results/likeness")
@@ -187,7 +264,7 @@ def main() -> None:
     mean_albedo = albedo_model.load(a.albedo).mean[..., :3]
     describer = likeness.FaceDescriber()
     d_feats, d_names = distractor_features(a, model, describer)
-    heads = test_heads(a)
+    heads = test_heads(a)[:a.heads]
     own = []
     for h in heads:
         f = describer.describe(artefacts.read_image(h["dir"] / "views" / h["front"]["color"]))
@@ -197,32 +274,26 @@ def main() -> None:
     gallery = likeness.Gallery.of(own + d_feats)
     spread = gallery.shape_spread()
     light = stills.still_lighting()
+    r_feats = distractor_render_features(a, model, describer)
+    r_spread = likeness.Gallery.of(r_feats).shape_spread()
     per: dict[str, dict] = {}
+    per_rev: dict[str, dict] = {}
     for i, h in enumerate(heads):
         ci = h["front"]["color_intrinsics"]
         K = Intrinsics(ci["width"], ci["height"], ci["fx"], ci["fy"], ci["cx"], ci["cy"])
         images = {}
         other, _, _ = stills.capture_photo(head_from_subject(h["subject"], model), int(h["truth"]["seed"]) + OTHER_SESSION)
         images["other-photo"] = other
-        for name, posed in probes_of(h, a, model, mean_albedo).items():
+        probes = probes_of(h, a, model, mean_albedo)
+        for name, posed in probes.items():
             images[name] = stills.still_render(posed.head, posed.model_to_camera, K, light)
         per[h["name"]] = rank_images(images, describer, gallery, i, spread, a.out / "probes" / h["name"])
+        per_rev[h["name"]] = rank_renders(own[i], probes, describer, r_feats, r_spread, a.out / "probes" / h["name"])
         print(f"{h['name']}: " + "  ".join(f"{n} " + "/".join(f"{per[h['name']][n][k]['rank_pct']:.1f}"
               for k in likeness.FEATURES) for n in images if per[h["name"]][n]["face_found"]), flush=True)
-    summary = {}
-    for name in PROBES:
-        rows = [per[h][name] for h in per if name in per[h]]
-        if not rows:
-            continue
-        found = [r for r in rows if r["face_found"]]
-        s = {"heads": len(rows), "face_found": len(found)}
-        for feat in likeness.FEATURES:
-            # a render without a detectable face counts as ranked last
-            pct = [r[feat]["rank_pct"] if r["face_found"] else 100.0 for r in rows]
-            s[feat] = {"mean_rank_pct": float(np.mean(pct)), "median_rank_pct": float(np.median(pct)),
-                       "top1_rate": float(np.mean([r["face_found"] and r[feat]["top1"] for r in rows]))}
-        summary[name] = s
-    real = portrait(a, model, mean_albedo, describer, own + d_feats, spread) if a.portrait else None
+    summary = summarise(per)
+    summary_rev = summarise(per_rev)
+    real = portrait(a, model, mean_albedo, describer, own + d_feats, spread, r_feats, r_spread) if a.portrait else None
     n_gallery = len(own) + len(d_feats)
     cmd = "python scripts/eval_likeness.py " + " ".join(sys.argv[1:])
     lines = [f"Likeness by ranking (paper's Table tab:id). Command: `{cmd}`", "",
@@ -235,11 +306,30 @@ def main() -> None:
     for name, s in summary.items():
         lines.append(f"| {PROBES[name]} | {s['heads']} | " + " | ".join(
             f"{s[k]['mean_rank_pct']:.1f} | {100 * s[k]['top1_rate']:.0f} %" for k in likeness.FEATURES) + " |")
+    lines += ["", f"Reverse (the issue's \"rank of the render among the population's renders\"): the person's photo "
+              f"is the query, the gallery = the probe's render + {len(r_feats)} distractor heads rendered the same "
+              "way (their true mesh and albedo, frontal pose); ranking % of the probe's render:", "",
+              "| probe | heads | " + " | ".join(f"{k} rank % | {k} top-1" for k in likeness.FEATURES) + " |",
+              "|---|---|" + "---|---|" * len(likeness.FEATURES)]
+    for name, s in summary_rev.items():
+        lines.append(f"| {PROBES[name]} | {s['heads']} | " + " | ".join(
+            f"{s[k]['mean_rank_pct']:.1f} | {100 * s[k]['top1_rate']:.0f} %" for k in likeness.FEATURES) + " |")
+    for name, s in summary.items():
+        if "optimize_on_the_same_heads" in s:
+            lines += ["", f"{PROBES[name]} ran on {s['heads']} heads; optimize (default) on those heads: " + ", ".join(
+                f"{k} {v:.1f} %" for k, v in s["optimize_on_the_same_heads"].items()) + "."]
     if real:
         lines += ["", f"Real portrait ({a.portrait}): its own photo among {real['gallery_size'] - 1} others "
                   f"({real['real_distractors']} real, the rest synthetic): ranking % per feature", "",
                   "| probe | " + " | ".join(likeness.FEATURES) + " |", "|---|" + "---|" * len(likeness.FEATURES)]
         for name, r in real["probes"].items():
+            lines.append(f"| {PROBES[name]} | " + " | ".join(
+                f"{r[k]['rank_pct']:.1f}" if r["face_found"] else "no face" for k in likeness.FEATURES) + " |")
+    if real:
+        lines += ["", "Real portrait, reverse (its photo the query; its fit's render among the distractor renders): "
+                  "ranking %", "", "| probe | " + " | ".join(likeness.FEATURES) + " |",
+                  "|---|" + "---|" * len(likeness.FEATURES)]
+        for name, r in real["reverse"].items():
             lines.append(f"| {PROBES[name]} | " + " | ".join(
                 f"{r[k]['rank_pct']:.1f}" if r["face_found"] else "no face" for k in likeness.FEATURES) + " |")
     lines += ["", "Features: " + "; ".join(f"{k} = {v}" for k, v in FEATURE_NOTES.items()) + "."]
@@ -251,7 +341,7 @@ def main() -> None:
         "no_identity_fits": str(a.no_identity_fits) if a.no_identity_fits else None,
         "distractors": {"n": len(d_feats), "population_seed": a.distractor_seed, "names": d_names},
         "gallery_size": n_gallery, "features": FEATURE_NOTES, "probes": PROBES, "summary": summary,
-        "per_head": per, "portrait": real, "seconds": time.perf_counter() - t0})
+        "per_head": per, "reverse": {"summary": summary_rev, "per_head": per_rev}, "portrait": real, "seconds": time.perf_counter() - t0})
     print(f"wrote {a.out / 'table.md'}, {a.out / 'likeness.json'} ({time.perf_counter() - t0:.0f} s)")
 
 

@@ -68,6 +68,15 @@ def still_render(head: SimHead, model_to_camera: np.ndarray, K: Intrinsics, ligh
     return np.round(img * 255).astype(np.uint8)
 
 
+def frontal_pose(head: SimHead, distance_m: float = 0.45) -> np.ndarray:
+    """(4, 4) model -> OpenCV camera: the head looking straight into the camera, the centre of
+    its 68 landmarks on the optical axis at ``distance_m``."""
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])      # model: y up, z out of the face
+    T[:3, 3] = -T[:3, :3] @ head.landmarks68.mean(axis=0) + [0.0, 0.0, distance_m]
+    return T
+
+
 def capture_photo(head: SimHead, seed: int, frames: range = range(0, 20)) -> tuple[np.ndarray, int, np.ndarray]:
     """One frame of the simulated capture of ``head`` with ``seed`` (its trajectory, room
     lighting, background, white balance): the most frontal of ``frames`` that is sharp and
