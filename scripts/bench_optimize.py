@@ -35,6 +35,9 @@ def main() -> None:
 
     from hifihead.fitting import optimize as O
     from hifihead.fitting import settings as S
+    from hifihead.malloc import keep_large_blocks
+
+    keep_large_blocks()             # as the stage's command does
 
     s = S.make({}, S.parse_overrides(a.sets))
     load0 = os.getloadavg()[0]

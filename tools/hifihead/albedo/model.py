@@ -48,7 +48,10 @@ class AlbedoModel:
         out = self.mean.astype(np.float32).copy()
         if coeffs is not None and len(coeffs):
             c = np.asarray(coeffs, np.float32)
-            out += np.tensordot(c, np.asarray(self.basis[: len(c)], np.float32), axes=1)
+            # one mode at a time: converting the whole float16 basis (K x 512^2 x 3) to float32
+            # first cost ~1 s, mostly page faults of the temporary, for a 3 MB result
+            for k in range(len(c)):
+                out += c[k] * self.basis[k]
         return out
 
 

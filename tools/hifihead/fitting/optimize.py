@@ -30,6 +30,7 @@ from the camera are switched off for that view.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -44,12 +45,14 @@ from ..errors import InputError
 from ..geometry import vertex_normals
 from ..model import package
 from ..render import deferred as D
+from . import appearance as A
 from . import crops as C
 from . import depth_refine
 from . import landmarks as LM
 from . import losses as Lo
 from . import quality as Q
 from . import vertex_refine
+from .adam import Adam
 from .settings import Settings
 
 FORMAT = "hifihead.optimize/1"
@@ -466,8 +469,7 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
               {"params": [p.sh], "lr": s.sh_lr},
               {"params": [p.rotation], "lr": s.rotation_lr},
               {"params": [p.translation], "lr": s.translation_lr}]
-    opt = torch.optim.Adam(groups)
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=s.lr_decay_every, gamma=s.lr_decay)
+    opt = Adam(groups, gamma=s.lr_decay, decay_every=s.lr_decay_every)
     params = [p.identity, p.expression, p.albedo, p.sh, p.rotation, p.translation]
     timers = Timers()
     history: dict[str, list[float]] = {k: [] for k in (*LOSS_NAMES, "total")}
@@ -538,7 +540,7 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
             renders, projected = r, proj
             break
         tb = timers.start()
-        opt.zero_grad(set_to_none=False)
+        opt.zero_grad()
         if total.requires_grad:
             total.backward()
         for q in params:
@@ -555,7 +557,6 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
         if p.expression.numel():              # blendshape weights are >= 0: a negative smile is identity
             with torch.no_grad():
                 p.expression.clamp_(min=0.0)
-        sched.step()
         timers.add("step", ts)
         if progress is not None:
             progress(it, history)
@@ -565,6 +566,200 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
         notes.append("identity loss requested but no identity network is available: term skipped")
     return Result(p, pose_matrices(pb, p), history, dict(timers), final, renders, projected.cpu().numpy() * (pb.size / 300.0),
                   lm_w.cpu().numpy(), cos, notes, refine_info, proj0, lm_w0)
+
+
+# --- the geometry-first schedule (the default) --------------------------------------------------
+
+def _pixels(pb: Problem, p: Params, alb_mean, alb_basis, vis: np.ndarray, whole_view: int | None):
+    """The constants of ``fitting.appearance`` on the current (fixed) geometry: the fragments
+    of the photometric mask's covered pixels (and all covered pixels of view ``whole_view``,
+    which the identity network sees), each one's SH basis (M, 9) of its unit normal, albedo
+    mean (M, 3) and modes (M, 3, K) sampled at its UV (None without an albedo model), observed
+    colour (M, 3), photometric weight (M,), and the fragments per view."""
+    with torch.no_grad():
+        Vd = camera_vertices(pb, p)
+        want = (pb.w_photo > 0).view(len(pb.views), pb.size, pb.size)
+        if whole_view is not None:
+            want[whole_view] = True
+        frags = D.fragments(Vd, pb.tris, pb.intr, vis, pixel_mask=want, rays=pb.rays)
+        nrm = D.interpolate_vertex(_camera_normals(pb, p, Vd), pb.tris, frags)
+        basis9 = D.sh_basis(nrm / nrm.norm(dim=-1, keepdim=True).clamp_min(1e-20))
+        m = len(frags.view)
+        basis_px = None
+        if alb_mean is None:
+            mean_px = torch.full((m, 3), 0.5, dtype=Vd.dtype, device=Vd.device)
+        else:
+            uv = D.interpolate_corner(pb.tri_uv, frags)
+            mean_px = D.sample_texture(alb_mean, uv)
+            if alb_basis is not None and len(p.albedo):
+                k, _, r, _ = alb_basis.shape       # the map is linear in the texels: sample the modes
+                basis_px = D.sample_texture(alb_basis.reshape(k * 3, r, r), uv).reshape(m, k, 3).transpose(1, 2).contiguous()
+        flat = frags.view * (pb.size * pb.size) + frags.pixel
+        counts = torch.bincount(frags.view, minlength=len(pb.views)).tolist()
+        return frags, basis9, mean_px, basis_px, pb.obs_rgb[flat], pb.w_photo[flat], counts
+
+
+def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: IdentityTerm | None,
+                            geometry, progress=None) -> Result | None:
+    """The default schedule (``Settings.geometry_first``), three phases on the same objective:
+
+    1. geometry: ``geometry(identity (K,), poses (B, 4, 4), expressions (B, E)) -> (identity,
+       poses, info, shared expression or None)``, the depth refinement with every view's pose
+       free, from fit-init's parameters (Gauss-Newton reaches the depth's optimum, which Adam's
+       150 steps did not);
+    2. appearance, solved: albedo and light by alternating IRLS on the fixed geometry
+       (``appearance.solve``; photometric term + albedo prior);
+    3. appearance, polished: ``geometry_first.iterations`` Adam steps on albedo and light with
+       every term (the identity network's gradient refreshed every ``identity_every`` steps).
+
+    History: fit-init's parameters, after phases 1-2, every Adam step, the final evaluation
+    (depth, landmark and prior terms are constant in phase 3). Returns None, parameters
+    untouched, when the geometry step could not run (the caller then runs ``optimise``)."""
+    W, g = s.weights, s.geometry_first
+    weights = {k: getattr(W, k) for k in LOSS_NAMES}
+    timers = Timers()
+    history: dict[str, list[float]] = {k: [] for k in (*LOSS_NAMES, "total")}
+    cos: dict[str, float | None] = {"init": None, "final": None}
+    use_id = ident is not None and W.identity > 0
+    front = next((i for i, v in enumerate(pb.views) if v.group == "front"), 0)
+    tris_np = pb.tris.cpu().numpy()
+    t_all = timers.start()
+
+    geometry_cache: dict = {}
+
+    def evaluate(final: bool, identity: bool = True):
+        """Every term at the current parameters, with the render (no gradients); pixel terms
+        at weight 0 are reported only in the final evaluation, as in ``optimise``. Visibility
+        and the contour match are kept while the geometry stays (phases 2 and 3)."""
+        with torch.no_grad():
+            if not geometry_cache:
+                tr = timers.start()
+                Vd = camera_vertices(pb, p)
+                geometry_cache["contour"], geometry_cache["lm_w"] = refresh(pb, Vd, s)
+                timers.add("refresh", tr)
+                tv = timers.start()
+                geometry_cache["vis"] = D.rasterize(Vd, tris_np, pb.intr, pb.size, pb.size)
+                timers.add("visibility", tv)
+            vis, contour, lm_w = geometry_cache["vis"], geometry_cache["contour"], geometry_cache["lm_w"]
+            terms, r, _ = _losses(pb, p, s, _albedo_map(alb_mean, alb_basis, p), contour, lm_w, vis,
+                                  need_render=True, timers=timers)
+            proj = terms.pop("_proj")
+            c = None
+            if ident is not None and identity:
+                ti = timers.start()
+                e = ident.embed_render(r.rgb[front], r.mask[front])    # one forward: loss and cosine
+                c = float((e * ident.target).sum() / (e.norm() * ident.target.norm()).clamp_min(1e-12))
+                if use_id:
+                    terms["identity"] = Lo.identity(e, ident.target)
+                timers.add("identity", ti)
+        vals = {k: float(v) for k, v in terms.items() if final or k not in ("rgb", "depth") or weights[k] > 0}
+        return vals, r, proj, lm_w, vis, c
+
+    def record(vals: dict[str, float]) -> None:
+        for k in LOSS_NAMES:
+            if k in vals:
+                history[k].append(vals[k])
+            elif k == "identity" and history[k]:       # the stale value still in use
+                history[k].append(history[k][-1])
+            else:
+                history[k].append(float("nan"))
+        history["total"].append(sum(weights[k] * history[k][-1] for k in LOSS_NAMES
+                                    if weights[k] > 0 and math.isfinite(history[k][-1])))
+
+    vals, _, proj0, lm_w0, _, cos["init"] = evaluate(final=False)
+    proj0, lm_w0 = proj0.cpu().numpy() * (pb.size / 300.0), lm_w0.cpu().numpy()
+    record(vals)
+
+    # 1. geometry
+    tr = timers.start()
+    c_new, T_new, refine_info, e_new = geometry(p.identity.detach().cpu().numpy().astype(np.float64),
+                                                pose_matrices(pb, p), p.expression.detach().cpu().numpy())
+    timers.add("refine", tr)
+    if refine_info is None:
+        return None
+    with torch.no_grad():
+        p.identity.copy_(torch.as_tensor(c_new, dtype=p.identity.dtype))
+        if e_new is not None:
+            p.expression.copy_(torch.as_tensor(e_new, dtype=p.expression.dtype).expand_as(p.expression))
+    set_poses(pb, p, T_new)
+    geometry_cache.clear()
+
+    # 2. appearance on the fixed geometry, solved
+    vals, r, *_ = evaluate(final=False, identity=False)       # at the new geometry, fit-init's appearance
+    ts = timers.start()
+    frags, basis9, mean_px, basis_px, obs, wpx, counts = _pixels(pb, p, alb_mean, alb_basis, geometry_cache["vis"],
+                                                                 front if use_id else None)
+    if W.rgb > 0 and g.solve_iterations > 0:
+        a, sh, _ = A.solve(mean_px, basis_px, p.albedo.detach(), basis9, p.sh.detach(), counts, obs, wpx,
+                           W.rgb, W.albedo_reg, g.solve_iterations)
+        with torch.no_grad():
+            p.albedo.copy_(a)
+            p.sh.copy_(sh)
+    timers.add("solve", ts)
+    fixed = {k: vals[k] for k in ("depth", "landmarks", "shape_reg", "expression_reg") if k in vals}
+    solved = dict(fixed)
+    with torch.no_grad():
+        if W.rgb > 0:
+            solved["rgb"] = float(Lo.photometric(A.colour(mean_px, basis_px, p.albedo, basis9, p.sh, counts), obs, wpx))
+        if len(p.albedo):
+            solved["albedo_reg"] = float(Lo.ridge(p.albedo))
+    record(solved)
+
+    # 3. appearance, polished with the whole objective
+    params = [p.albedo, p.sh]
+    opt = Adam([{"params": [p.albedo], "lr": s.lr * g.lr_scale}, {"params": [p.sh], "lr": s.sh_lr * g.lr_scale}],
+               gamma=s.lr_decay, decay_every=s.lr_decay_every)
+    lo = sum(counts[:front])
+    front_px, front_rows = frags.pixel[lo:lo + counts[front]], slice(lo, lo + counts[front])
+    front_mask = r.mask[front]
+    id_grads = None
+    for it in range(g.iterations):
+        tf = timers.start()
+        col = A.colour(mean_px, basis_px, p.albedo, basis9, p.sh, counts)
+        terms: dict[str, torch.Tensor] = {}
+        total = col.new_zeros(())
+        if W.rgb > 0:
+            terms["rgb"] = Lo.photometric(col, obs, wpx)
+            total = total + W.rgb * terms["rgb"]
+        if len(p.albedo):
+            terms["albedo_reg"] = Lo.ridge(p.albedo)
+            total = total + W.albedo_reg * terms["albedo_reg"]
+        timers.add("forward", tf)
+        if use_id and it % g.identity_every == 0:
+            ti = timers.start()
+            img = col.new_zeros(pb.size * pb.size, 3).index_put((front_px,), col[front_rows]).view(pb.size, pb.size, 3)
+            lid = Lo.identity(ident.embed_render(img, front_mask), ident.target)
+            terms["identity"] = lid
+            gr = torch.autograd.grad(W.identity * lid, params, retain_graph=True, allow_unused=True)
+            id_grads = [torch.zeros_like(q) if gi is None else gi.detach() for q, gi in zip(params, gr)]
+            timers.add("identity", ti)
+        record({**fixed, **{k: float(v.detach()) for k, v in terms.items()}})
+        tb = timers.start()
+        opt.zero_grad()
+        if total.requires_grad:
+            total.backward()
+        for q in params:
+            if q.grad is None:
+                q.grad = torch.zeros_like(q)
+        if id_grads is not None:
+            for q, gi in zip(params, id_grads):
+                q.grad.add_(gi)
+        timers.add("backward", tb)
+        tst = timers.start()
+        if s.grad_clip > 0:
+            torch.nn.utils.clip_grad_value_(params, s.grad_clip)
+        opt.step()
+        timers.add("step", tst)
+        if progress is not None:
+            progress(it, history)
+
+    vals, renders, proj, lm_w, _, cos["final"] = evaluate(final=True)
+    record(vals)
+    final = {k: history[k][-1] for k in (*LOSS_NAMES, "total")}
+    timers.add("loop", t_all)
+    timers["iterations"] = float(g.iterations)
+    return Result(p, pose_matrices(pb, p), history, dict(timers), final, renders, proj.cpu().numpy() * (pb.size / 300.0),
+                  lm_w.cpu().numpy(), cos, [], refine_info, proj0, lm_w0)
 
 
 # --- the stage ---------------------------------------------------------------------------------
@@ -670,6 +865,15 @@ def _fit_vector(values, n: int) -> np.ndarray:
 def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None,
         s: Settings, progress=None) -> dict:
     """Run the optimisation and write OUT atomically (layout: ``stages/optimize.py``)."""
+    if s.threads == 1:          # numpy's BLAS too (the depth refinement's products)
+        from .init_pipeline import _one_blas_thread
+        with _one_blas_thread():
+            return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress)
+    return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress)
+
+
+def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None,
+         s: Settings, progress=None) -> dict:
     from . import optimize_outputs as O
 
     t0 = time.perf_counter()
@@ -756,7 +960,7 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
         if pb.expr is not None:
             expr_basis = model.expressions[[model.expression_names.index(e) for e in s.expressions]]
 
-        def refine_fn(c, T, e):
+        def refine_fn(c, T, e, views_move=None):
             exclude = None
             if any(v.hair_zone is not None for v in views):
                 X = model.shape(c)
@@ -764,7 +968,8 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
                                                      np.stack([v.intrinsics for v in views]),
                                                      [v.hair_zone for v in views], rs.hair_margin_mm * 1e-3)
             try:
-                r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c, rs,
+                r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c,
+                                        rs if views_move is None else dataclasses.replace(rs, views_move=views_move),
                                         drop=[v.hair_mask_depth for v in views], exclude=exclude,
                                         noise_mm=q if exclude is not None else None,   # outliers: hair
                                         expressions=None if expr_basis is None else (expr_basis, e.mean(0)))
@@ -772,7 +977,15 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
                 notes.append(f"depth refinement skipped: {err}")
                 return c, T, None, None
             return r.identity, r.poses, r.info, r.expression
-    res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress, refine=refine_fn)
+    res = None
+    if s.geometry_first.enabled and refine_fn is not None:
+        res = optimise_geometry_first(pb, params, s, alb_mean, alb_basis, ident,
+                                      lambda c, T, e: refine_fn(c, T, e, views_move=True), progress=progress)
+        if res is None:             # the depth refinement could not run (its note says why)
+            notes.append("geometry first: no depth refinement, the joint Adam schedule instead")
+            refine_fn = None
+    if res is None:
+        res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress, refine=refine_fn)
     tv = time.perf_counter()
     res.identity_offset, res.vertex_refine, vr_notes = vertex_refine.after_optimize(
         model, Path(views_dir), vdoc, views, res.poses, res.params.identity.detach().cpu().numpy().astype(np.float64),

@@ -72,6 +72,24 @@ class VertexRefine:
 
 
 @dataclass
+class GeometryFirst:
+    """The default schedule (``fitting.optimize.optimise_geometry_first``): the depth
+    refinement's Gauss-Newton fits the identity and every view's pose to the fused depth
+    from fit-init's start (``refine`` settings, each view's pose free), then albedo and light
+    are solved on that fixed geometry (alternating IRLS, ``fitting.appearance``) and polished by
+    a short Adam phase with the whole objective. ``enabled: false``: the joint Adam loop of
+    ``iterations`` steps, then the refinement (the schedule before issue 14; single views with
+    expressions and fits without depth always take it)."""
+
+    enabled: bool = True
+    solve_iterations: int = 4            # alternating light / albedo IRLS solves
+    iterations: int = 20                 # Adam steps on albedo and light, every loss term
+    lr_scale: float = 0.2                # their learning rates: lr and sh_lr x this (a polish
+                                         # from the solved optimum, not a search)
+    identity_every: int = 10             # identity-network gradient refreshed every k steps
+
+
+@dataclass
 class SingleView:
     """What changes when only one view exists (a Portrait still): nothing but that view's noisy
     depth constrains the shape, so the prior and the landmarks count more and a slight
@@ -87,7 +105,7 @@ class SingleView:
 
 @dataclass
 class Settings:
-    iterations: int = 150
+    iterations: int = 150                # joint Adam steps (geometry_first.enabled false, or no depth)
     lr: float = 0.05                     # Adam, coefficients (paper)
     lr_decay: float = 0.9                # x this every lr_decay_every steps (paper)
     lr_decay_every: int = 10
@@ -134,9 +152,12 @@ class Settings:
     facial_hair_margin: float = 0.03     # ... grown by this x crop size (the mask stops short of the
                                          # hair's edge, where the volume is thin but not skin)
     single_view: SingleView = field(default_factory=lambda: SingleView())
+    geometry_first: GeometryFirst = field(default_factory=GeometryFirst)
     device: str = "auto"                 # auto | cpu | cuda
     threads: int = 1                     # torch CPU threads (0 = torch's default; on a shared 2-core
-                                         # machine 2 OpenMP threads ran 2-5x slower than 1)
+                                         # machine 2 OpenMP threads ran 2-5x slower than 1); with 1,
+                                         # numpy's BLAS also runs on one thread (its two spun: the
+                                         # depth refinement took 2x the CPU seconds)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -247,6 +268,9 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
     sv = s.single_view
     if s.depth_noise_reference_mm <= 0 or sv.prior <= 0 or sv.landmarks < 0 or sv.identity < 0 or sv.identity_every < 1:
         raise ValueError("depth_noise_reference_mm, single_view.prior > 0; single_view weights >= 0; identity_every >= 1")
+    gf = s.geometry_first
+    if gf.solve_iterations < 0 or gf.iterations < 0 or gf.lr_scale <= 0 or gf.identity_every < 1:
+        raise ValueError("geometry_first: solve_iterations, iterations >= 0, lr_scale > 0, identity_every >= 1")
     if s.device not in ("auto", "cpu", "cuda"):
         raise ValueError(f"device: expected auto, cpu or cuda, got {s.device!r}")
     return s

@@ -25,6 +25,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy import sparse
 
 from ..register import rigid
 from ..register.surface import Surface, boundary_edge_mask
@@ -76,21 +77,34 @@ def _twist(w: np.ndarray, o: np.ndarray) -> np.ndarray:
     return D
 
 
-def _basis_rows(Bt: np.ndarray, corners: np.ndarray, bary: np.ndarray, normals: np.ndarray,
-                chunk: int = 16384) -> np.ndarray:
-    """(m, K) d(residual)/dc of points interpolated from ``corners`` (m, j) with ``bary`` (m, j),
-    displaced along model-frame ``normals`` (m, 3): sum_j bary_j n . B[:, corner_j]. Chunked so
-    that the (chunk, 3, K) gathers stay small."""
-    out = np.empty((len(normals), Bt.shape[2]), Bt.dtype)
-    normals = normals.astype(Bt.dtype)
-    bary = bary.astype(Bt.dtype)
-    for a in range(0, len(normals), chunk):
-        sl = slice(a, a + chunk)
-        acc = 0.0
-        for j in range(corners.shape[1]):
-            acc = acc + np.einsum("md,mdk->mk", normals[sl] * bary[sl, j:j + 1], Bt[corners[sl, j]])
-        out[sl] = acc
-    return out
+def _normal_rows(corners: np.ndarray, bary: np.ndarray, normals: np.ndarray, n: int) -> sparse.csr_matrix:
+    """(m, 3n) sparse rows s with s . vec(B[:, :, j]) = d(residual)/dc_j for points interpolated
+    from ``corners`` (m, j) with ``bary`` (m, j) and displaced along model-frame ``normals``
+    (m, 3): row m holds bary_mj n_m at the columns 3 corner_mj + (0, 1, 2)."""
+    m, j = corners.shape
+    cols = (3 * np.asarray(corners, np.int32)[:, :, None] + np.arange(3, dtype=np.int32)).reshape(-1)
+    vals = (np.asarray(bary, np.float64)[:, :, None] * np.asarray(normals, np.float64)[:, None, :]).reshape(-1)
+    return sparse.csr_matrix((vals, cols, np.arange(0, 3 * j * m + 1, 3 * j, dtype=np.int32)), shape=(m, 3 * n))
+
+
+def _accumulate(A: np.ndarray, b: np.ndarray, Bf: np.ndarray, S: sparse.csr_matrix, P: np.ndarray,
+                w: np.ndarray, r: np.ndarray) -> None:
+    """A += J^T diag(w) J and b += J^T (w r) for the Jacobian J = [S Bf, P] of m pairs: S (m, 3n)
+    from ``_normal_rows``, Bf (3n, K) the basis (row 3v + d: vertex v, axis d), P (m, p) the
+    pose columns. The coefficient block is Bf^T (S^T W S) Bf: S^T W S is a sparse (3n, 3n)
+    matrix over neighbouring vertices, so the m x K Jacobian is never formed (the dense m x K^2
+    product took ~4x longer, in float32)."""
+    k = Bf.shape[1]
+    if S.shape[0] == 0:
+        return
+    Sw = sparse.csr_matrix((S.data * np.repeat(w, np.diff(S.indptr)), S.indices, S.indptr), shape=S.shape).T
+    A[:k, :k] += Bf.T @ ((Sw @ S) @ Bf)
+    cross = Bf.T @ (Sw @ P)
+    A[:k, k:] += cross
+    A[k:, :k] += cross.T
+    A[k:, k:] += P.T @ (P * w[:, None])
+    b[:k] += Bf.T @ (Sw @ r)
+    b[k:] += P.T @ (w * r)
 
 
 def _closest_over_groups(surfaces: list[Surface | None], D: np.ndarray, Y: np.ndarray):
@@ -134,9 +148,8 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     data -> model residual changes by less than ``tol`` (relative) or after ``iterations``.
     """
     B = np.asarray(basis, np.float64)
-    # (n, 3, K) float32: rows gather fast; the normal equations of the many data -> model pairs
-    # are summed in float32 (a Gauss-Newton step needs no more), the rest in float64
-    Bt = np.ascontiguousarray(B.transpose(1, 2, 0), np.float32)
+    Bf = np.ascontiguousarray(B.transpose(1, 2, 0)).reshape(-1, B.shape[0])   # (3n, K), row 3v + d
+    nv = B.shape[1]
     mu = np.asarray(mean, np.float64)
     tris = np.asarray(triangles, np.int64)
     k = B.shape[0]
@@ -170,10 +183,10 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         dist1, q1, nrm1, bnd1, g1 = _closest_over_groups(target.surfaces, D, Y)
         keep = (dist1 <= max_distance) & ~bnd1
         n1, q1, g1 = nrm1[keep], q1[keep], g1[keep]
-        J1 = np.zeros((len(n1), npar))
-        J1[:, :k] = _basis_rows(Bt, np.flatnonzero(keep)[:, None], np.ones((len(n1), 1)), n1 @ R)
-        J1[:, k:k + 3] = np.cross(Y[keep] - o, n1)
-        J1[:, k + 3:k + 6] = n1
+        S1 = _normal_rows(np.flatnonzero(keep)[:, None], np.ones((len(n1), 1)), n1 @ R, nv)
+        P1 = np.zeros((len(n1), npar - k))                              # pose columns
+        P1[:, 0:3] = np.cross(Y[keep] - o, n1)
+        P1[:, 3:6] = n1
         r1 = -((Y[keep] - q1) * n1).sum(axis=1)
         # data -> model
         c2 = Surface(Y, tris, boundary_edge=model_boundary).closest(G)
@@ -183,15 +196,15 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         n2 = Gn[keep2] * np.sign((Gn[keep2] * c2.normal[keep2]).sum(axis=1, keepdims=True) + 1e-12)
         P = np.einsum("mj,mjd->md", bary, Y[tri])
         Gk, g2 = G[keep2], grp[keep2]
-        J2 = np.zeros((len(n2), npar), np.float32)
-        J2[:, :k] = _basis_rows(Bt, tri, bary, n2 @ R)
-        J2[:, k:k + 3] = np.cross(P - o, n2)
-        J2[:, k + 3:k + 6] = n2
+        S2 = _normal_rows(tri, bary, n2 @ R, nv)
+        P2 = np.zeros((len(n2), npar - k))
+        P2[:, 0:3] = np.cross(P - o, n2)
+        P2[:, 3:6] = n2
         if free:
             # a data point of group g moves with that group's correction: d(-q . n) = -(q - o) x n . w - n . v
-            for J, pts, nn, gg in ((J1, q1, n1, g1), (J2, Gk, n2, g2)):
+            for J, pts, nn, gg in ((P1, q1, n1, g1), (P2, Gk, n2, g2)):
                 rows = np.flatnonzero(gg > 0)
-                cols = k + 6 + 6 * (gg[rows] - 1)
+                cols = 6 + 6 * (gg[rows] - 1)
                 Jg = np.hstack([-np.cross(pts[rows] - o, nn[rows]), -nn[rows]])
                 for a in range(6):
                     J[rows, cols + a] = Jg[:, a]
@@ -206,8 +219,9 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         if vw is not None:
             w1 *= vw[keep]
             w2 *= np.einsum("mj,mj->m", bary, vw[tri])
-        A = J1.T @ (J1 * w1[:, None]) + (J2.T @ (J2 * w2[:, None].astype(np.float32))).astype(np.float64)
-        b = J1.T @ (w1 * r1) + (J2.T @ (w2 * r2).astype(np.float32)).astype(np.float64)
+        A, b = np.zeros((npar, npar)), np.zeros(npar)
+        _accumulate(A, b, Bf, S1, P1, w1, r1)
+        _accumulate(A, b, Bf, S2, P2, w2, r2)
         A[:k, :k] += np.diag(prior_w)
         b[:k] -= prior_w * (c - c0)
         A += 1e-12 * np.eye(len(A))

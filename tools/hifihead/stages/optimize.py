@@ -92,6 +92,9 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     from ..errors import InputError
     from ..fitting import optimize as opt
     from ..fitting import settings as S
+    from ..malloc import keep_large_blocks
+
+    keep_large_blocks()             # its large temporaries: no page faults each iteration
 
     cfg = {}
     if config_file is not None:
