@@ -8,7 +8,12 @@ expression weights}. Each Adam step renders every view with the deferred rendere
 
     w_rgb L_rgb + w_depth L_depth + w_id L_id + w_lan L_lan + w_shp |c|^2 + w_alb |a|^2
 
-(``fitting.losses``). After the last step, ``fitting.depth_refine`` fits the identity and one
+(``fitting.losses``). That is the joint schedule (``optimise``); the default is geometry first
+(``optimise_geometry_first``, issue 14): the Gauss-Newton depth fit below with every view's pose
+free, from fit-init's start, then albedo and light solved on that geometry and polished by a
+few Adam steps with every term: the same objective at ~1/10 of the cost, and the depth's
+optimum, which 150 joint Adam steps did not reach. Joint schedule: after the last step,
+``fitting.depth_refine`` fits the identity and one
 rigid correction to the views' fused depth by robust Gauss-Newton (``refine`` settings; Adam
 on the joint objective stops well short of the depth's own optimum); the final render, losses
 and outputs are of the refined fit. Only the face-part triangles of UV tile 0 are drawn: the albedo map
@@ -400,6 +405,7 @@ class Result:
     lm_weight_init: np.ndarray | None = None   # (B, L)
     identity_offset: np.ndarray | None = None  # (N, 3) per-vertex offset of the neutral (fitting.vertex_refine)
     vertex_refine: dict | None = None          # its diagnostics (None: not run)
+    schedule: str = "joint"                    # "joint" (optimise) or "geometry-first": what the history holds
 
 
 def _albedo_map(alb_mean, alb_basis, p: Params) -> torch.Tensor | None:
@@ -759,7 +765,7 @@ def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_b
     timers.add("loop", t_all)
     timers["iterations"] = float(g.iterations)
     return Result(p, pose_matrices(pb, p), history, dict(timers), final, renders, proj.cpu().numpy() * (pb.size / 300.0),
-                  lm_w.cpu().numpy(), cos, [], refine_info, proj0, lm_w0)
+                  lm_w.cpu().numpy(), cos, [], refine_info, proj0, lm_w0, schedule="geometry-first")
 
 
 # --- the stage ---------------------------------------------------------------------------------
@@ -978,7 +984,12 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
                 return c, T, None, None
             return r.identity, r.poses, r.info, r.expression
     res = None
-    if s.geometry_first.enabled and refine_fn is not None:
+    hair = any(v.hair_mask is not None and v.hair_mask.any() for v in views)
+    if s.geometry_first.enabled and refine_fn is not None and hair:
+        # facial hair: from fit-init's start the robust depth fit settles the chin on the beard
+        # (test scene: 1.68 mm vs 0.55); Adam's landmarks and silhouette first keep it on the skin
+        notes.append("geometry first: facial hair found, the joint Adam schedule instead")
+    if s.geometry_first.enabled and refine_fn is not None and not hair:
         res = optimise_geometry_first(pb, params, s, alb_mean, alb_basis, ident,
                                       lambda c, T, e: refine_fn(c, T, e, views_move=True), progress=progress)
         if res is None:             # the depth refinement could not run (its note says why)

@@ -176,7 +176,8 @@ def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_di
             _dots(ov, res.projected[b][used], (255, 0, 0))
             artefacts.write_image(tmp / "overlays" / f"{v.group}.png", ov)
         history = {k: [_finite(x) for x in v] for k, v in res.history.items()}
-        artefacts.write_json(tmp / "losses.json", {"iterations": s.iterations, "weights": s.to_dict()["weights"],
+        artefacts.write_json(tmp / "losses.json", {"iterations": len(res.history["total"]) - 1,
+                                                   "schedule": res.schedule, "weights": s.to_dict()["weights"],
                                                    "history": history})
         plot_losses(res.history, tmp / "losses.png")
         res.timings["total_s"] = time.perf_counter() - t0

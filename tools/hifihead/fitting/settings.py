@@ -79,7 +79,8 @@ class GeometryFirst:
     are solved on that fixed geometry (alternating IRLS, ``fitting.appearance``) and polished by
     a short Adam phase with the whole objective. ``enabled: false``: the joint Adam loop of
     ``iterations`` steps, then the refinement (the schedule before issue 14; single views with
-    expressions and fits without depth always take it)."""
+    expressions, fits without depth and captures with facial hair always take it: from
+    fit-init's start the robust depth fit settles a chin on the beard)."""
 
     enabled: bool = True
     solve_iterations: int = 4            # alternating light / albedo IRLS solves

@@ -58,11 +58,13 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     """Fit identity, albedo, per-view lighting and poses to the views in VIEWS (a select-frames
     folder), starting from INIT (a fit-init folder): the paper's RGB, depth, identity and
     landmark losses with shape/albedo regularisation, rendered by a differentiable deferred
-    renderer (CPU; CUDA when available), Adam with lr 0.05 x 0.9 every 10 steps;
-    then a robust Gauss-Newton refinement of identity and pose to the views' fused
-    depth (--set refine.iterations=0 switches it off), and a regularised per-vertex
-    refinement of the face toward that depth beyond the basis (--no-vertex-refine
-    switches it off).
+    renderer (CPU; CUDA when available). Geometry first: a robust Gauss-Newton fit of the
+    identity and every view's pose to the views' fused depth; then albedo and per-view
+    light solved on that geometry (alternating IRLS) and polished by 20 Adam steps with every
+    loss term (--set geometry_first.enabled=false: the joint Adam loop of `iterations` steps,
+    lr 0.05 x 0.9 every 10, then the Gauss-Newton refinement; --set refine.iterations=0
+    switches the Gauss-Newton step off); last, a regularised per-vertex refinement of the face
+    toward that depth beyond the basis (--no-vertex-refine switches it off).
 
     Settings: the defaults (hifihead/fitting/settings.py), then the 'optimize:' section of
     --config, then each --set (e.g. --set weights.identity=0 --set views=front --set
