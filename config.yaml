@@ -65,7 +65,10 @@ texture:
 # linear RGB, mm^2 of depth, px^2 of a 300-px crop, coefficients in std.
 optimize:
   model: models/ict        # shape basis of fit-init and optimize (or build_3dmm.out, e.g. models/augmented)
-  iterations: 150
+  geometry_first:          # Gauss-Newton geometry first, then albedo + light solved and polished by Adam
+    enabled: true          # false: the joint Adam loop of `iterations` steps (slower; facial hair always takes it)
+    iterations: 20         # Adam steps of the polish
+  iterations: 150          # joint Adam steps (geometry_first.enabled false)
   lr: 0.05                 # Adam, x lr_decay every lr_decay_every steps (paper)
   crop_size: 300
   weights: {rgb: 20.0, depth: 3.0, identity: 0.5, landmarks: 0.02, shape_reg: 0.001, albedo_reg: 0.001}
