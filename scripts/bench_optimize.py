@@ -7,7 +7,8 @@ results/demo/fit-init), the default settings (4 views, 300x300 crops, identity l
 Prints wall and CPU seconds per phase and per iteration: visibility (numba z-buffer),
 forward (torch render + losses), backward, identity (SFace on the front view, every k-th
 step), refresh (contour re-match), step (Adam), refine (the depth refinement after the loop,
-once: its ms/it column is not per step). CPU time is the process's (all threads): on
+once: its ms/it column is not per step; with the default geometry-first schedule it is the
+Gauss-Newton geometry, and solve the albedo/light IRLS, both once). CPU time is the process's (all threads): on
 a shared machine whose load average exceeds its cores, wall time mostly measures the
 neighbours. The target (issue 6): optimize under 30 s on 2 cores, identity loss included.
 """
@@ -47,11 +48,14 @@ def main() -> None:
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     t = doc["timings"]
     n = max(1, int(t["iterations"]))
-    print(f"views: {[v['group'] for v in doc['views_used']]}  crop {s.crop_size}  iterations {n}  "
-          f"threads {s.threads}  identity weight {s.weights.identity} every {s.identity_every}")
+    gf = s.geometry_first
+    every = gf.identity_every if gf.enabled else s.identity_every
+    print(f"views: {[v['group'] for v in doc['views_used']]}  crop {s.crop_size}  "
+          f"schedule {'geometry first' if gf.enabled else 'joint'}  Adam steps {n}  "
+          f"threads {s.threads}  identity weight {s.weights.identity} every {every}")
     print(f"load average: {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end ({os.cpu_count()} CPUs)")
     print(f"{'phase':<12}{'wall s':>9}{'cpu s':>9}{'wall ms/it':>12}{'cpu ms/it':>11}")
-    for k in ("visibility", "forward", "backward", "identity", "refresh", "step", "refine", "loop"):
+    for k in ("visibility", "forward", "backward", "identity", "refresh", "step", "refine", "solve", "loop"):
         w, c = t.get(f"{k}_s", 0.0), t.get(f"{k}_cpu_s", 0.0)
         print(f"{k:<12}{w:9.2f}{c:9.2f}{1e3 * w / n:12.1f}{1e3 * c / n:11.1f}")
     print(f"setup {t['setup_s']:.2f} s (wall), identity network setup {t.get('identity_setup_s', 0):.2f} s")
