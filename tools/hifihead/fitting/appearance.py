@@ -77,7 +77,7 @@ def solve(mean_px: torch.Tensor, basis_px: torch.Tensor | None, a: torch.Tensor,
                 X = Y * al[:, c:c + 1]                                        # (m, 9)
                 A = (X * w[:, None]).T @ X
                 rhs = (X * w[:, None]).T @ o[:, c]
-                A = A.double() + 1e-9 * float(A.diagonal().mean().clamp_min(1e-12)) * torch.eye(9, dtype=torch.float64)
+                A = A.double() + 1e-9 * float(A.diagonal().mean().clamp_min(1e-12)) * torch.eye(9, dtype=torch.float64, device=A.device)
                 sh[b, :, c] = torch.linalg.solve(A, rhs.double()).to(sh.dtype)
         if basis_px is not None and a.numel():
             irr = irradiance(basis9, sh, counts)
@@ -88,7 +88,7 @@ def solve(mean_px: torch.Tensor, basis_px: torch.Tensor | None, a: torch.Tensor,
             A = G.T @ G
             rhs = G.T @ t
             del G
-            A = A.double() + w_alb * torch.eye(a.numel(), dtype=torch.float64)
+            A = A.double() + w_alb * torch.eye(a.numel(), dtype=torch.float64, device=A.device)
             a = torch.linalg.solve(A, rhs.double()).to(a.dtype)
         history.append(float(objective(colour(mean_px, basis_px, a, basis9, sh, counts), obs, weight, a, w_rgb, w_alb)))
     return a, sh, history
