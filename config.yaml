@@ -126,6 +126,7 @@ refine_maps:
   networks: models/refine
   budget_s: 900       # wall-clock cap of the training (the demo's short training; ~200 steps at load 25)
   steps: 200          # training steps: a reproducible length (null: the budget alone decides)
+  calibration_heads: 48   # heads the per-region detail calibration is learnt from (~4 s each at 1024)
   tile: 544           # inference tiles (texels) and their overlap
   overlap: 32
   device: auto        # auto | cpu | cuda (auto: CUDA when torch sees a GPU)

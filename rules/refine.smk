@@ -77,17 +77,19 @@ rule train_refine:
         budget_s=RM["budget_s"],
         seed=RM["seed"],
         steps=f"--steps {RM['steps']}" if RM.get("steps") else "",
+        calibration_heads=RM.get("calibration_heads", 48),
         hifihead=HIFIHEAD,
     # a cache of 32 heads' maps (float16) + the patch bank + the bases' fit
     threads: 1
     resources:
         mem_mb=lambda wc: 2000 + 32 * RM["resolution"] ** 2 * 12 // 2**20,
-        runtime=lambda wc: int(RM["budget_s"] / 60) + 15,
+        runtime=lambda wc: int(RM["budget_s"] / 60) + 15 + RM.get("calibration_heads", 48) // 10,
     conda:
         "../envs/hifihead.yaml"
     shell:
         "{params.hifihead} model train-refine {params.population:q} --bases {input.bases:q} --out {output.networks:q} "
-        "--budget-s {params.budget_s} --seed {params.seed} --threads {threads} {params.steps} --quiet > {log:q} 2>&1"
+        "--budget-s {params.budget_s} --seed {params.seed} --threads {threads} {params.steps} "
+        "--calibration-heads {params.calibration_heads} --quiet > {log:q} 2>&1"
 
 
 rule refine_maps:

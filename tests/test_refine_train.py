@@ -44,12 +44,16 @@ def test_training_data_fits_heads_with_the_bases(setup):
 def test_train_refine_writes_a_loadable_package(setup):
     out = setup / "refine"
     res = CliRunner().invoke(cli, ["model", "train-refine", str(setup / "train-pop"), "--bases", str(setup / "bases"),
-                                   "--out", str(out), "--steps", "12", "--patch", "32", "--batch", "2", "--quiet"],
+                                   "--out", str(out), "--steps", "12", "--patch", "32", "--batch", "2",
+                                   "--calibration-heads", "4", "--quiet"],
                              catch_exceptions=False)
     assert res.exit_code == 0, res.output
     nets = package.load(out)
     assert nets.resolution == HI and nets.manifest["training"]["steps"] == 12
     assert (out / "loss_curve.png").is_file()
+    # the band-energy calibration: one row of weights per region, its region map at the maps' size
+    assert nets.calibration is not None and nets.calibration.weights.shape[0] == len(nets.manifest["source"]["regions"])
+    assert nets.labels.shape == (HI, HI) and set(np.unique(nets.labels)) <= set(range(8)) | {255}
 
 
 def test_train_refine_rejects_a_population_below_the_bases_resolution(setup):

@@ -21,6 +21,8 @@ import numpy as np
 import torch
 
 from ..color import srgb_decode, srgb_encode
+from . import calibrate
+from .augment import soft_regions
 from .networks import Generator
 from .package import Networks
 
@@ -101,15 +103,26 @@ def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
     noise = detail_noise(*active.shape, max(nets.albedo.spec.noise_channels, nets.normal.spec.noise_channels))
     res_a, n_a = tiled_residual(nets.albedo, np.concatenate([fit_a, noise[..., :nets.albedo.spec.noise_channels]], -1),
                                 active, settings)
-    ref_a = np.clip(fit_a + blend * res_a, 0, 1)
+    net_a = np.clip(fit_a + blend * res_a, 0, 1)
+    ref_a, report, scale = net_a, None, None
+    if nets.calibration is not None:
+        # the pore / hair band's amount per region (calibrate.py); off the face the fit stays
+        soft = soft_regions(nets.labels, nets.calibration.weights.shape[0], nets.resolution / 512)
+        cal, scale, report = calibrate.apply(nets.calibration, fit_a, net_a, nets.labels, soft)
+        ref_a = fit_a + blend * (cal - fit_a)
     t1 = time.perf_counter()
     fit_n = np.asarray(normal, np.float32)
-    res_n, n_n = tiled_residual(nets.normal, np.concatenate([ref_a, fit_n, noise[..., :nets.normal.spec.noise_channels]], -1),
+    # the normal net reads the albedo net's own output, as in training
+    res_n, n_n = tiled_residual(nets.normal, np.concatenate([net_a, fit_n, noise[..., :nets.normal.spec.noise_channels]], -1),
                                 active, settings)
+    if scale is not None:
+        res_n = res_n + calibrate.normal_detail(fit_n, scale, nets.resolution / 1024)
     ref_n = fit_n + blend * res_n
     ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
     t2 = time.perf_counter()
     stats = {"tiles": {"albedo": n_a, "normal": n_n, "size": min(settings.tile, albedo.shape[0]),
                        "overlap": settings.overlap},
              "seconds": {"albedo": round(t1 - t0, 3), "normal": round(t2 - t1, 3)}}
+    if report is not None:
+        stats["calibration"] = report
     return srgb_decode(ref_a).astype(np.float32), ref_n.astype(np.float32), stats

@@ -8,6 +8,9 @@ Layout (manifest schema ``data_schema/refine-networks.v1.schema.json``)::
       normal_net.pt    state dict of the normal generator
       face_mask.png    (R, R) uint8 face region of the UV tile the networks refine (255 = face)
       loss_curve.png   the training losses
+      regions.png      (R, R) uint8 the bases' region index per texel (255 off the face), with
+                       the band-energy calibration in refine.json (``calibration``; optional:
+                       folders without them refine without calibration)
 
 Discriminators are training-only and not stored. Loading checks the manifest, the files'
 SHA-256 and that each state dict fits its network, so a corrupt or foreign file is an
@@ -26,11 +29,12 @@ import torch
 
 from .. import artefacts
 from ..errors import InputError
+from .calibrate import Calibration
 from .networks import Generator, GeneratorSpec
 
 FORMAT = "hifihead.refine-networks/1"
 FILES = {"albedo": "albedo_net.pt", "normal": "normal_net.pt", "face_mask": "face_mask.png",
-         "loss_curve": "loss_curve.png"}
+         "loss_curve": "loss_curve.png", "regions": "regions.png"}
 
 
 @dataclass
@@ -39,6 +43,8 @@ class Networks:
     normal: Generator
     face: np.ndarray              # (R, R) bool
     manifest: dict[str, Any]
+    labels: np.ndarray | None = None          # (R, R) uint8 region index (255 off the face)
+    calibration: Calibration | None = None    # per-region band-energy calibration (calibrate.py)
 
     @property
     def resolution(self) -> int:
@@ -54,15 +60,22 @@ def sha256(path: Path) -> str:
 
 
 def save(out: Path, albedo: Generator, normal: Generator, face: np.ndarray, manifest: dict[str, Any],
-         loss_curve_png: np.ndarray | None) -> Path:
-    """Write the networks folder atomically; ``manifest`` gets networks, files and checksums."""
+         loss_curve_png: np.ndarray | None, labels: np.ndarray | None = None,
+         calibration: Calibration | None = None) -> Path:
+    """Write the networks folder atomically; ``manifest`` gets networks, files and checksums
+    (and the calibration with the region labels it needs, when given)."""
     with artefacts.atomic_dir(out) as tmp:
         torch.save(albedo.state_dict(), tmp / FILES["albedo"])
         torch.save(normal.state_dict(), tmp / FILES["normal"])
         artefacts.write_image(tmp / FILES["face_mask"], np.where(face, 255, 0).astype(np.uint8))
-        files = {k: v for k, v in FILES.items() if k != "loss_curve" or loss_curve_png is not None}
+        calibrated = calibration is not None and labels is not None
+        files = {k: v for k, v in FILES.items()
+                 if (k != "loss_curve" or loss_curve_png is not None) and (k != "regions" or calibrated)}
         if loss_curve_png is not None:
             artefacts.write_image(tmp / FILES["loss_curve"], loss_curve_png)
+        if calibrated:
+            artefacts.write_image(tmp / FILES["regions"], np.asarray(labels, np.uint8))
+            manifest = {**manifest, "calibration": calibration.to_dict()}
         doc = {**manifest, "resolution": int(face.shape[0]), "files": files,
                "networks": {"albedo": albedo.spec.to_dict(), "normal": normal.spec.to_dict()},
                "sha256": {k: sha256(tmp / FILES[k]) for k in ("albedo", "normal")}}
@@ -94,4 +107,14 @@ def load(folder: str | Path) -> Networks:
     mask = artefacts.read_image(folder / FILES["face_mask"])
     if mask.ndim != 2 or mask.shape != (doc["resolution"], doc["resolution"]):
         raise InputError(folder / FILES["face_mask"], f"expected a {doc['resolution']} px greyscale mask, got {mask.shape}")
-    return Networks(_generator(folder, doc, "albedo"), _generator(folder, doc, "normal"), mask > 127, doc)
+    labels, calibration = None, None
+    if "calibration" in doc:
+        labels = artefacts.read_image(folder / FILES["regions"])
+        if labels.shape != mask.shape:
+            raise InputError(folder / FILES["regions"], f"expected a {doc['resolution']} px region map, got {labels.shape}")
+        try:
+            calibration = Calibration.from_dict(doc["calibration"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(folder / "refine.json", f"calibration unreadable ({type(e).__name__})") from None
+    return Networks(_generator(folder, doc, "albedo"), _generator(folder, doc, "normal"), mask > 127, doc,
+                    labels, calibration)

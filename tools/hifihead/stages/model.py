@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import click
@@ -165,9 +166,12 @@ def build_texture_bases(dataset: Path, out: Path, model_dir: Path, lo: int, hi: 
 @click.option("--batch", type=int, default=6, show_default=True, help="Patches per step.")
 @click.option("--threads", type=int, default=1, show_default=True,
               help="Torch CPU threads (1: on a shared 2-core machine a second thread mostly waits).")
+@click.option("--calibration-heads", type=click.IntRange(0, None), default=48, show_default=True,
+              help="Training heads (the population's, then augmented ones) the per-region band-energy "
+                   "calibration is learnt from (0: none; refine-maps then keeps the networks' detail as it is).")
 @click.option("--quiet", is_flag=True, help="No per-step loss lines.")
 def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, steps: int | None, seed: int,
-                 patch: int, batch: int, threads: int, quiet: bool) -> None:
+                 patch: int, batch: int, threads: int, calibration_heads: int, quiet: bool) -> None:
     """Train refine-maps' albedo and normal networks on POPULATION into OUT.
 
     POPULATION: a head dataset (hifihead synth heads) with albedo.exr and normal.exr at least
@@ -176,11 +180,16 @@ def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, 
     augmented (regions of other heads swapped in, Reinhard colour transfer), fitted with
     regional-fit's regional fit, and cut into face patches (see docs/refine.md).
 
+    After the networks, a per-region calibration of the refined albedo's pore / hair band
+    energy is learnt from --calibration-heads fitted training heads (docs/refine.md).
+
     OUT gets refine.json (schema data_schema/refine-networks.v1.schema.json: networks, file
-    checksums, training record and loss history), albedo_net.pt, normal_net.pt,
-    face_mask.png and loss_curve.png.
+    checksums, training record and loss history, calibration), albedo_net.pt, normal_net.pt,
+    face_mask.png, regions.png (the bases' regions, for the calibration) and loss_curve.png.
     """
-    from ..refine import curve, package, train, training_data
+    import numpy as np
+
+    from ..refine import calibrate, curve, package, train, training_data
     from ..texture import bases as texture_bases
 
     if patch < 32 or patch % 32:
@@ -203,8 +212,16 @@ def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, 
                      "history": result.history},
     }
     png = curve.loss_curve_png(result.history) if result.history else None
-    path = package.save(out, result.albedo, result.normal, data.face, manifest, png)
-    click.echo(f"wrote {path}: {result.steps} steps on {result.heads_seen} augmented heads in {result.seconds:.0f} s")
+    labels = np.asarray(bases.labels_hi)
+    cal = None
+    if calibration_heads:
+        t = time.perf_counter()
+        cal = calibrate.learn(data.store, data.regions, data.face, data.degrade, labels, calibration_heads,
+                              np.random.default_rng(seed + 1), settings.augment)
+        manifest["training"]["calibration_seconds"] = round(time.perf_counter() - t, 1)
+    path = package.save(out, result.albedo, result.normal, data.face, manifest, png, labels, cal)
+    click.echo(f"wrote {path}: {result.steps} steps on {result.heads_seen} augmented heads in {result.seconds:.0f} s"
+               + (f", calibration from {calibration_heads} heads" if cal is not None else ""))
 @model.command("build-hair")
 @click.option("--model", "model_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
               help="Model package whose mean head the styles are generated on.")
