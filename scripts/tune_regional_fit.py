@@ -69,18 +69,23 @@ def head_settings(o: Path, w: Path, subject: Path, bases, model, a) -> dict:
         else:
             tex = delight.DelitTexture(delight.low_band_match(plain.albedo, plain.covered, ref, ls * bases.lo),
                                        plain.weight, plain.covered)
-        for ridge in a.ridge:
-            coeffs = regional.fit_coefficients(bases, tex.albedo, tex.weight, ridge=ridge)
+        for ridge, lam in itertools.product(a.ridge, a.prior):
+            target, weight = tex.albedo, tex.weight
+            if lam > 0:
+                target, weight = regional.with_prior(bases, tex.albedo, tex.weight, ref,
+                                                     {r: lam for r in a.prior_regions})
+            coeffs = regional.fit_coefficients(bases, target, weight, ridge=ridge,
+                                               region_ridge={r: ridge * a.region_ridge for r in a.prior_regions})
             raw, _ = regional.synthesize(bases, coeffs, feather=0.0)
             for seam in a.seam_sigma:
                 pred = raw if seam == 0 else raw + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight,
                                                                                  sigma=seam)
-                out[(mode if ls else "-", ls, ridge, seam, 0)] = psnrs(pred, truth, mask, bases.labels_hi)
+                out[(mode if ls else "-", ls, ridge, lam, seam, 0)] = psnrs(pred, truth, mask, bases.labels_hi)
                 for f in a.feather:
                     fp = pred + regional.feather_borders(bases, coeffs, sigma=f)
-                    out[(mode if ls else "-", ls, ridge, seam, f)] = psnrs(fp, truth, mask, bases.labels_hi)
+                    out[(mode if ls else "-", ls, ridge, lam, seam, f)] = psnrs(fp, truth, mask, bases.labels_hi)
         if a.delit:
-            out[(mode if ls else "-", ls, "delit", 0, 0)] = psnrs(up(tex.albedo, size), truth, mask,
+            out[(mode if ls else "-", ls, "delit", 0, 0, 0)] = psnrs(up(tex.albedo, size), truth, mask,
                                                                         bases.labels_hi)
     return out
 
@@ -94,6 +99,10 @@ def main() -> int:
     ap.add_argument("--low-sigma", type=float, nargs="+", default=[0.0, 0.02, 0.04])
     ap.add_argument("--mode", nargs="+", default=["view"], choices=["view", "blend"])
     ap.add_argument("--ridge", type=float, nargs="+", default=[regional.RIDGE])
+    ap.add_argument("--prior", type=float, nargs="+", default=[0.0],
+                    help="weights of optimize's global albedo as a second observation (regional.with_prior)")
+    ap.add_argument("--region-ridge", type=float, default=1.0, help="ridge factor of the --prior-regions")
+    ap.add_argument("--prior-regions", nargs="+", default=["lips"], choices=list(regions.NAMES))
     ap.add_argument("--seam-sigma", type=float, nargs="+", default=[0.0])
     ap.add_argument("--feather", type=float, nargs="*", default=[], help="also with feather_borders of these sigmas (fractions of the tile)")
     ap.add_argument("--delit", action="store_true", help="also score the de-lit maps themselves")
@@ -111,10 +120,10 @@ def main() -> int:
     names = ["face", *regions.NAMES]
     mean = {k: {r: float(np.mean([per[h][k][r]["psnr_db"] for h in heads])) for r in names} for k in per[heads[0]]}
     print(f"\n{len(heads)} heads ({', '.join(heads)}); PSNR dB, mean over heads; margin = worst region minus global's")
-    print("| mode | low sigma | ridge | seam sigma | feather | " + " | ".join(names) + " | margin |")
-    print("|---|---|---|---|---|" + "---|" * (len(names) + 1))
+    print("| mode | low sigma | ridge | prior | seam sigma | feather | " + " | ".join(names) + " | margin |")
+    print("|---|---|---|---|---|---|" + "---|" * (len(names) + 1))
     for k, m in mean.items():
-        key = ("global", "-", "-", "-", "-") if k == "global" else k
+        key = ("global", "-", "-", "-", "-", "-") if k == "global" else k
         margin = min(m[r] - mean["global"][r] for r in names)
         print("| " + " | ".join(map(str, key)) + " | " + " | ".join(f"{m[r]:.2f}" for r in names) + f" | {margin:+.2f} |")
     return 0

@@ -91,11 +91,12 @@ def tv_normal_matrix(bases) -> tuple[np.ndarray, np.ndarray]:
 
 
 def fit_coefficients(bases, albedo_lo: np.ndarray, weight: np.ndarray, w_tv: float = W_TV,
-                     ridge: float = RIDGE) -> dict[str, np.ndarray]:
+                     ridge: float = RIDGE, region_ridge: dict[str, float] | None = None) -> dict[str, np.ndarray]:
     """Regional coefficients {region: (K_k,) float32} fitted to a low-resolution albedo.
 
     albedo_lo: (lo, lo, 3) float32 linear RGB; weight: (lo, lo) float32 >= 0 per texel
-    confidence (0 = unknown: those texels are filled by the bases, the TV and the prior).
+    confidence (0 = unknown: those texels are filled by the bases, the TV and the prior);
+    region_ridge: a ridge of its own for the regions named (the others take ``ridge``).
     """
     a = np.asarray(albedo_lo, np.float32).reshape(-1, 3)
     w = np.asarray(weight, np.float32).ravel()
@@ -104,13 +105,32 @@ def fit_coefficients(bases, albedo_lo: np.ndarray, weight: np.ndarray, w_tv: flo
     from ..fitting.init_pipeline import _one_blas_thread
 
     with _one_blas_thread():            # tall-skinny GEMMs: OpenBLAS threads only spin (measured 15x slower)
-        return _fit(bases, a, w, w_tv, ridge)
+        return _fit(bases, a, w, w_tv, ridge, region_ridge or {})
 
 
-def _fit(bases, a: np.ndarray, w: np.ndarray, w_tv: float, ridge: float) -> dict[str, np.ndarray]:
+def with_prior(bases, albedo_lo: np.ndarray, weight: np.ndarray, prior: np.ndarray,
+               prior_weight: dict[str, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The fit's (target, weight) with a second observation ``prior`` (lo, lo, 3) (optimize's
+    global albedo) of weight ``prior_weight[region]`` per texel of each region named:
+    w |I - a|^2 + l |I - g|^2 = (w + l) |I - (w a + l g) / (w + l)|^2 + const, so the fit
+    itself is unchanged. Where the de-lit unwrap is poor and the global model good (the lips,
+    whose unwrap is darkened by the lip line and the mouth's shadow and brightened by
+    highlights, docs/texture.md) the region's modes are held near the global albedo."""
+    lam = np.zeros(bases.labels_lo.shape, np.float32)
+    for name, v in prior_weight.items():
+        lam[bases.labels_lo == bases.regions.index(name)] = v
+    w = np.asarray(weight, np.float32)
+    total = w + lam
+    target = (w[..., None] * albedo_lo + lam[..., None] * prior) / np.maximum(total, 1e-12)[..., None]
+    return np.where(total[..., None] > 0, target, albedo_lo).astype(np.float32), total
+
+
+def _fit(bases, a: np.ndarray, w: np.ndarray, w_tv: float, ridge: float,
+         region_ridge: dict[str, float]) -> dict[str, np.ndarray]:
     sizes = bases.n_components
     offsets = np.concatenate([[0], np.cumsum(sizes)])
-    lhs = w_tv * bases.tv_matrix + ridge * np.eye(offsets[-1])
+    ridges = np.concatenate([np.full(n, region_ridge.get(name, ridge)) for name, n in zip(bases.regions, sizes)])
+    lhs = w_tv * bases.tv_matrix + np.diag(ridges)
     rhs = -w_tv * bases.tv_mean
     for k, il in enumerate(bases.index_lo):
         mean, modes = bases.lo_part(k)                                   # (n, 3, K)
