@@ -40,7 +40,15 @@ def _networks(args):
     for g in nets:
         torch.nn.init.normal_(g.head.weight, std=1e-3)
     face = face_inside(load_model(ROOT / "models" / "ict"), args.resolution)
-    return package.Networks(nets[0], nets[1], face, {"resolution": args.resolution})
+    # the band-energy calibration costs what 8 regions cost, whatever they are: 8 stripes of the face
+    from hifihead.refine.calibrate import FEATURE_SIGMAS, Calibration
+
+    stripes = (np.arange(args.resolution) * 8 // args.resolution)[:, None].repeat(args.resolution, 1)
+    labels = np.where(face, stripes, 255).astype(np.uint8)
+    weights = np.zeros((8, len(FEATURE_SIGMAS) + 5))
+    weights[:, -1] = np.log(1e-5)
+    return package.Networks(nets[0], nets[1], face, {"resolution": args.resolution}, labels,
+                            Calibration(weights, np.zeros(8)))
 
 
 def main() -> None:

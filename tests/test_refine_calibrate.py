@@ -44,22 +44,22 @@ def test_fit_model_recovers_a_log_linear_relation():
 def test_apply_sets_each_regions_band_energy_and_leaves_the_rest():
     rng = np.random.default_rng(1)
     lab = _labels()
-    masks = calibrate.inner_masks(lab, 2, calibrate.BAND_SIGMA * R / 1024)
+    inner = calibrate.inner_labels(lab, 2, calibrate.BAND_SIGMA * R / 1024)
     fit = _skin(rng, 0.002)
     refined = _skin(rng, 0.01)
-    now = calibrate.band_energies(refined, masks, R / 1024)
+    now = calibrate.band_energies(refined, inner, 2, R / 1024)
     target = np.array([4.0, 0.25]) * now                     # more detail on the left, less on the right
     # a calibration that predicts exactly these energies whatever the features: intercepts only
     weights = np.zeros((2, len(calibrate.FEATURE_SIGMAS) + 5))
     weights[:, -1] = np.log(target)
     cal = calibrate.Calibration(weights, np.zeros(2), target_scale=1.0)
-    out, _, report = calibrate.apply(cal, fit, refined, lab, soft_regions(lab, 2, 1.0))
-    got = calibrate.band_energies(out, masks, R / 1024)
+    out, _, report = calibrate.apply(cal, fit, refined, lab, 1.0)
+    got = calibrate.band_energies(out, inner, 2, R / 1024)
     assert np.allclose(got, target, rtol=0.15), (got, target)
     assert report["scales"][0] > 1.5 and report["scales"][1] < 0.7
     # the colour below the band is kept, and nothing changes off the regions
     low = lambda x: cv2.GaussianBlur(luminance(x).astype(np.float32), (0, 0), 6)
-    inside = masks.any(0)
+    inside = inner < 2
     assert np.abs(low(out) - low(refined))[inside].max() < 0.01
     far = cv2.dilate((lab != 255).astype(np.uint8), np.ones((9, 9), np.uint8)) == 0
     assert np.allclose(out[far], refined[far], atol=1e-6)
@@ -68,10 +68,10 @@ def test_apply_sets_each_regions_band_energy_and_leaves_the_rest():
 def test_solve_scales_stays_in_range_when_the_target_is_unreachable():
     rng = np.random.default_rng(2)
     lab = _labels()
-    masks = calibrate.inner_masks(lab, 2, 1.0)
+    inner = calibrate.inner_labels(lab, 2, 1.0)
     x = _skin(rng, 0.01)
     high = x - cv2.GaussianBlur(x, (0, 0), 0.5)
-    s = calibrate.solve_scales(x - high, high, masks, np.array([0.0, 1e9]), 0.25)
+    s = calibrate.solve_scales(x - high, high, inner, np.array([0.0, 1e9]), 0.25)
     assert 0 <= s[0] <= 1 and s[1] == calibrate.MAX_SCALE
 
 
@@ -83,3 +83,11 @@ def test_normal_detail_is_the_fits_band_scaled():
     one = calibrate.normal_detail(n, np.ones((64, 64), np.float32), 1.0)
     assert np.abs(zero).max() == 0 and np.abs(one[..., :2]).std() > 0.01
     assert np.allclose(calibrate.normal_detail(n, np.full((64, 64), 2, np.float32), 1.0), 2 * one, atol=1e-6)
+
+
+def test_scale_map_is_the_soft_regions_weighting():
+    lab = _labels()[::4, ::4].copy()
+    values = np.array([2.0, 0.5])
+    soft = soft_regions(lab, 2, 3.0)
+    expect = np.tensordot(values.astype(np.float32), soft, 1) + (1 - soft.sum(0))
+    assert np.allclose(calibrate.scale_map(values, lab, 3.0), expect, atol=1e-4)

@@ -45,34 +45,40 @@ def log_band(y: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.Laplacian(cv2.GaussianBlur(y, (0, 0), sigma), cv2.CV_32F) * np.float32(sigma ** 2)
 
 
-def inner_masks(labels: np.ndarray, n_regions: int, sigma: float) -> np.ndarray:
-    """(K, H, W) bool: each region eroded by the LoG's reach (chart padding and borders are not detail)."""
+def inner_labels(labels: np.ndarray, n_regions: int, sigma: float) -> np.ndarray:
+    """(H, W) int: each texel's region where the region, eroded by the LoG's reach, holds it
+    (chart padding and borders are not detail), else n_regions."""
     r = int(np.ceil(3 * sigma)) + 1
     k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-    return np.stack([cv2.erode((labels == i).astype(np.uint8), k) > 0 for i in range(n_regions)])
+    out = np.full(labels.shape, n_regions, np.int64)
+    for i in range(n_regions):
+        out[cv2.erode((labels == i).astype(np.uint8), k) > 0] = i
+    return out
 
 
-def features(srgb: np.ndarray, masks: np.ndarray, f: float) -> np.ndarray:
-    """(K, F) features of a fitted sRGB albedo (H, W, 3) in each region mask (K, H, W) bool;
-    f = resolution / 1024 (the texel scales are set at 1024)."""
+def _region_means(x: np.ndarray, inner: np.ndarray, n_regions: int) -> np.ndarray:
+    """(K,) mean of x (H, W) over each region of an ``inner_labels`` map (0 where empty)."""
+    count = np.bincount(inner.ravel(), minlength=n_regions + 1)[:n_regions]
+    total = np.bincount(inner.ravel(), weights=x.ravel().astype(np.float64), minlength=n_regions + 1)[:n_regions]
+    return np.where(count > 0, total / np.maximum(count, 1), 0.0)
+
+
+def features(srgb: np.ndarray, inner: np.ndarray, n_regions: int, f: float) -> np.ndarray:
+    """(K, F) features of a fitted sRGB albedo (H, W, 3) per region of ``inner`` (inner_labels);
+    f = resolution / 1024 (the texel scales are set at 1024). Empty regions get zeros."""
     y = luminance(srgb).astype(np.float32)
-    bands = [log_band(y, s * f) for s in FEATURE_SIGMAS]
-    low = cv2.GaussianBlur(y, (0, 0), 4 * f)
-    contrast = (y - low) ** 2
-    rows = []
-    for m in masks:
-        if not m.any():
-            rows.append(np.zeros(len(FEATURE_SIGMAS) + 5, np.float64))
-            continue
-        e = [np.log(float((b[m] ** 2).mean()) + ENERGY_FLOOR) for b in bands]
-        rows.append(np.array([*e, *srgb[m].mean(0), np.log(float(contrast[m].mean()) + ENERGY_FLOOR), 1.0]))
-    return np.asarray(rows)
+    energies = [_region_means(log_band(y, s * f) ** 2, inner, n_regions) for s in FEATURE_SIGMAS]
+    contrast = _region_means((y - cv2.GaussianBlur(y, (0, 0), 4 * f)) ** 2, inner, n_regions)
+    colour = np.stack([_region_means(srgb[..., c], inner, n_regions) for c in range(3)], 1)
+    present = np.bincount(inner.ravel(), minlength=n_regions + 1)[:n_regions] > 0
+    rows = np.concatenate([np.log(np.stack(energies, 1) + ENERGY_FLOOR), colour,
+                           np.log(contrast + ENERGY_FLOOR)[:, None], np.ones((n_regions, 1))], 1)
+    return np.where(present[:, None], rows, 0.0)
 
 
-def band_energies(srgb: np.ndarray, masks: np.ndarray, f: float) -> np.ndarray:
+def band_energies(srgb: np.ndarray, inner: np.ndarray, n_regions: int, f: float) -> np.ndarray:
     """(K,) mean squared LoG band (sigma BAND_SIGMA x f) of the luminance in each region."""
-    b = log_band(luminance(srgb).astype(np.float32), BAND_SIGMA * f)
-    return np.array([float((b[m] ** 2).mean()) if m.any() else 0.0 for m in masks])
+    return _region_means(log_band(luminance(srgb).astype(np.float32), BAND_SIGMA * f) ** 2, inner, n_regions)
 
 
 @dataclass(frozen=True)
@@ -121,50 +127,56 @@ def fit_model(feats: list[np.ndarray], energies: list[np.ndarray], ridge: float 
     return Calibration(weights, spread, target_scale)
 
 
-def solve_scales(low: np.ndarray, high: np.ndarray, masks: np.ndarray, target: np.ndarray, f: float) -> np.ndarray:
+def solve_scales(low: np.ndarray, high: np.ndarray, inner: np.ndarray, target: np.ndarray, f: float) -> np.ndarray:
     """(K,) factors s >= 0 with mean LoG energy of luminance(low + s high) = target per region
-    (the energy is a quadratic in s; where the target is below its minimum, the minimiser)."""
+    of ``inner`` (the energy is a quadratic in s; where the target is below its minimum, the minimiser)."""
+    k = len(target)
     bl = log_band(luminance(low).astype(np.float32), BAND_SIGMA * f)
     bh = log_band(luminance(high).astype(np.float32), BAND_SIGMA * f)
-    s = np.ones(len(masks))
-    for k, m in enumerate(masks):
-        if not m.any():
-            continue
-        a, b, c = float((bl[m] ** 2).mean()), float((bl[m] * bh[m]).mean()), float((bh[m] ** 2).mean())
-        if c <= ENERGY_FLOOR:
-            continue
-        disc = b * b - c * (a - target[k])
-        s[k] = (-b + np.sqrt(disc)) / c if disc > 0 else -b / c
-    return np.clip(s, 0.0, MAX_SCALE)
+    a, b, c = (_region_means(x, inner, k) for x in (bl * bl, bl * bh, bh * bh))
+    ok = c > ENERGY_FLOOR
+    c = np.where(ok, c, 1.0)
+    disc = b * b - c * (a - target)
+    s = np.where(disc > 0, (-b + np.sqrt(np.maximum(disc, 0))) / c, -b / c)
+    return np.clip(np.where(ok, s, 1.0), 0.0, MAX_SCALE)
+
+
+def scale_map(values: np.ndarray, labels: np.ndarray, feather_px: float) -> np.ndarray:
+    """(H, W) float32 per-region values feathered across borders: sum_k v_k w_k with w_k the
+    region's one-hot blurred by feather_px and renormalised (augment.soft_regions' weights;
+    blurring is linear, so two blurs give it), 1 away from every region."""
+    n = len(values)
+    face = (labels < n).astype(np.float32)
+    v = np.where(labels < n, np.asarray(values, np.float32)[np.minimum(labels, n - 1)], 0).astype(np.float32)
+    total = cv2.GaussianBlur(face, (0, 0), feather_px)
+    out = cv2.GaussianBlur(v, (0, 0), feather_px) / np.maximum(total, 1e-6)
+    return np.where(total > 1e-6, out, 1.0).astype(np.float32)
 
 
 def apply(calibration: Calibration, fit_srgb: np.ndarray, refined_srgb: np.ndarray, labels: np.ndarray,
-          soft: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+          feather_px: float) -> tuple[np.ndarray, np.ndarray, dict]:
     """Calibrated refined sRGB albedo (H, W, 3), the normals' factor map (H, W) and a report.
-
-    The normals' factor is the one that would give the FIT's own albedo band the target
-    energy: the bases draw pores and hairs into albedo and normals with the same modes, so the
-    fit's normal band scaled by it has the detail the albedo is given (``normal_detail``).
 
     fit_srgb: the regional fit (H, W, 3) sRGB, whose features predict the truth's energy;
     refined_srgb: the networks' output (H, W, 3) sRGB; labels (H, W) region index (other
-    values: off the face); soft (K, H, W) feathered region weights (augment.soft_regions).
+    values: off the face); feather_px: the factors' blend across region borders (Gaussian sigma).
+    The normals' factor is the one that would give the FIT's own albedo band the target
+    energy: the bases draw pores and hairs into albedo and normals with the same modes, so the
+    fit's normal band scaled by it has the detail the albedo is given (``normal_detail``).
     """
     f = labels.shape[0] / 1024
-    masks = inner_masks(labels, len(soft), BAND_SIGMA * f)
-    target = calibration.target_scale * calibration.predict(features(fit_srgb, masks, f))
+    k = calibration.weights.shape[0]
+    inner = inner_labels(labels, k, BAND_SIGMA * f)
+    target = calibration.target_scale * calibration.predict(features(fit_srgb, inner, k, f))
     x = np.asarray(refined_srgb, np.float32)
     high = x - cv2.GaussianBlur(x, (0, 0), HIGH_PASS_SIGMA * f)
-    low = x - high
-    s = solve_scales(low, high, masks, target, f)
+    s = solve_scales(x - high, high, inner, target, f)
     fit = np.asarray(fit_srgb, np.float32)
     fit_high = fit - cv2.GaussianBlur(fit, (0, 0), HIGH_PASS_SIGMA * f)
-    s_fit = solve_scales(fit - fit_high, fit_high, masks, target, f)
-    covered = soft.sum(0)
-    as_map = lambda v: (np.tensordot(v.astype(np.float32), soft, 1) + (1 - covered)).astype(np.float32)
-    out = np.clip(low + as_map(s)[..., None] * high, 0, 1)
-    return out, as_map(s_fit), {"scales": s.round(3).tolist(), "fit_scales": s_fit.round(3).tolist(),
-                                "target_energy": target.tolist()}
+    s_fit = solve_scales(fit - fit_high, fit_high, inner, target, f)
+    out = np.clip(x - high + scale_map(s, labels, feather_px)[..., None] * high, 0, 1)
+    return out, scale_map(s_fit, labels, feather_px), {"scales": s.round(3).tolist(), "fit_scales": s_fit.round(3).tolist(),
+                                                       "target_energy": target.tolist()}
 
 
 def normal_detail(fit_normal: np.ndarray, scale: np.ndarray, f: float) -> np.ndarray:
@@ -185,7 +197,7 @@ def learn(store, regions: np.ndarray, face: np.ndarray, degrade, labels: np.ndar
     from .augment import AugmentSettings, augmented_head
 
     f = labels.shape[0] / 1024
-    masks = inner_masks(labels, len(regions), BAND_SIGMA * f)
+    inner = inner_labels(labels, len(regions), BAND_SIGMA * f)
     feats, energies = [], []
     for i in iterate(range(n_heads)):
         if i < len(store):
@@ -193,6 +205,6 @@ def learn(store, regions: np.ndarray, face: np.ndarray, degrade, labels: np.ndar
         else:
             true_a, true_n, _ = augmented_head(store, regions, face, rng, augment or AugmentSettings())
         fit_a, _ = degrade(true_a, true_n, rng)
-        feats.append(features(srgb_encode(fit_a).astype(np.float32), masks, f))
-        energies.append(band_energies(srgb_encode(true_a).astype(np.float32), masks, f))
+        feats.append(features(srgb_encode(fit_a).astype(np.float32), inner, len(regions), f))
+        energies.append(band_energies(srgb_encode(true_a).astype(np.float32), inner, len(regions), f))
     return fit_model(feats, energies, ridge, target_scale)

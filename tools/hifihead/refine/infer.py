@@ -22,7 +22,6 @@ import torch
 
 from ..color import srgb_decode, srgb_encode
 from . import calibrate
-from .augment import soft_regions
 from .networks import Generator
 from .package import Networks
 
@@ -107,8 +106,7 @@ def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
     ref_a, report, scale = net_a, None, None
     if nets.calibration is not None:
         # the pore / hair band's amount per region (calibrate.py); off the face the fit stays
-        soft = soft_regions(nets.labels, nets.calibration.weights.shape[0], nets.resolution / 512)
-        cal, scale, report = calibrate.apply(nets.calibration, fit_a, net_a, nets.labels, soft)
+        cal, scale, report = calibrate.apply(nets.calibration, fit_a, net_a, nets.labels, nets.resolution / 512)
         ref_a = fit_a + blend * (cal - fit_a)
     t1 = time.perf_counter()
     fit_n = np.asarray(normal, np.float32)
