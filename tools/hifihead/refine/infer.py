@@ -113,10 +113,12 @@ def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
     # the normal net reads the albedo net's own output, as in training
     res_n, n_n = tiled_residual(nets.normal, np.concatenate([net_a, fit_n, noise[..., :nets.normal.spec.noise_channels]], -1),
                                 active, settings)
-    if scale is not None:
-        res_n = res_n + calibrate.normal_detail(fit_n, scale, nets.resolution / 1024)
     ref_n = fit_n + blend * res_n
     ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
+    if scale is not None:
+        # onto the unit normals: the net's raw output is not unit length (its loss sees it normalised)
+        ref_n = ref_n + blend * calibrate.normal_detail(fit_n, scale, nets.resolution / 1024)
+        ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
     t2 = time.perf_counter()
     stats = {"tiles": {"albedo": n_a, "normal": n_n, "size": min(settings.tile, albedo.shape[0]),
                        "overlap": settings.overlap},
