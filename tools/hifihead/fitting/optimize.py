@@ -462,6 +462,29 @@ def _losses(pb: Problem, p: Params, s: Settings, texture, contour: Contour, lm_w
     return terms, r, Vc
 
 
+def _adam_step(opt, params: list, total: torch.Tensor, id_grads: list | None, grad_clip: float,
+               timers: "Timers") -> tuple[float, float]:
+    """Backward of ``total`` plus the identity term's gradients computed apart (``id_grads``, or
+    None), clipped, then one optimiser step; returns the step timer's start (the caller adds
+    what it does after the step to that time)."""
+    tb = timers.start()
+    opt.zero_grad()
+    if total.requires_grad:
+        total.backward()
+    for q in params:
+        if q.grad is None:
+            q.grad = torch.zeros_like(q)
+    if id_grads is not None:
+        for q, g in zip(params, id_grads):
+            q.grad.add_(g)
+    timers.add("backward", tb)
+    ts = timers.start()
+    if grad_clip > 0:
+        torch.nn.utils.clip_grad_value_(params, grad_clip)
+    opt.step()
+    return ts
+
+
 def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: IdentityTerm | None,
              progress=None, refine=None) -> Result:
     """The Adam loop; ``refine(identity (K,), poses (B, 4, 4), expressions (B, E)) -> (identity,
@@ -545,21 +568,7 @@ def optimise(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: Id
             final = {k: history[k][-1] for k in (*LOSS_NAMES, "total")}
             renders, projected = r, proj
             break
-        tb = timers.start()
-        opt.zero_grad()
-        if total.requires_grad:
-            total.backward()
-        for q in params:
-            if q.grad is None:
-                q.grad = torch.zeros_like(q)
-        if id_grads is not None:
-            for q, g in zip(params, id_grads):
-                q.grad.add_(g)
-        timers.add("backward", tb)
-        ts = timers.start()
-        if s.grad_clip > 0:
-            torch.nn.utils.clip_grad_value_(params, s.grad_clip)
-        opt.step()
+        ts = _adam_step(opt, params, total, id_grads, s.grad_clip, timers)
         if p.expression.numel():              # blendshape weights are >= 0: a negative smile is identity
             with torch.no_grad():
                 p.expression.clamp_(min=0.0)
@@ -740,21 +749,7 @@ def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_b
             id_grads = [torch.zeros_like(q) if gi is None else gi.detach() for q, gi in zip(params, gr)]
             timers.add("identity", ti)
         record({**fixed, **{k: float(v.detach()) for k, v in terms.items()}})
-        tb = timers.start()
-        opt.zero_grad()
-        if total.requires_grad:
-            total.backward()
-        for q in params:
-            if q.grad is None:
-                q.grad = torch.zeros_like(q)
-        if id_grads is not None:
-            for q, gi in zip(params, id_grads):
-                q.grad.add_(gi)
-        timers.add("backward", tb)
-        tst = timers.start()
-        if s.grad_clip > 0:
-            torch.nn.utils.clip_grad_value_(params, s.grad_clip)
-        opt.step()
+        tst = _adam_step(opt, params, total, id_grads, s.grad_clip, timers)
         timers.add("step", tst)
         if progress is not None:
             progress(it, history)
