@@ -124,6 +124,19 @@ def distractor_render_features(a, model, describer) -> list[likeness.FaceFeature
     return feats
 
 
+def _ranked(query: likeness.FaceFeatures, gallery: likeness.Gallery, spread: np.ndarray, own: int,
+            with_distances: bool = True) -> dict:
+    """Per feature the rank of gallery entry ``own`` for ``query`` (and, optionally, its distance
+    and the others' median distance)."""
+    row = {"face_found": True}
+    for feat, d in likeness.distances(query, gallery, spread).items():
+        pct, top1 = likeness.rank(d, own)
+        row[feat] = {"rank_pct": pct, "top1": top1}
+        if with_distances:
+            row[feat].update(d_own=float(d[own]), d_others_median=float(np.median(np.delete(d, own))))
+    return row
+
+
 def rank_renders(photo: likeness.FaceFeatures, probes: dict[str, reconstructions.Posed], describer,
                  renders: list[likeness.FaceFeatures], spread: np.ndarray, save: Path) -> dict[str, dict]:
     """The reverse ranking: the person's photo as the query, the gallery = this probe's render
@@ -133,14 +146,8 @@ def rank_renders(photo: likeness.FaceFeatures, probes: dict[str, reconstructions
         img = stills.still_render(posed.head, stills.frontal_pose(posed.head), TRUEDEPTH_PORTRAIT, light)
         artefacts.write_image(save / f"{name}_frontal.png", img)
         f = describer.describe(img)
-        if f is None:
-            out[name] = {"face_found": False}
-            continue
-        row = {"face_found": True}
-        for feat, d in likeness.distances(photo, likeness.Gallery.of([f] + renders), spread).items():
-            pct, top1 = likeness.rank(d, 0)
-            row[feat] = {"rank_pct": pct, "top1": top1}
-        out[name] = row
+        out[name] = ({"face_found": False} if f is None else
+                     _ranked(photo, likeness.Gallery.of([f] + renders), spread, 0, with_distances=False))
     return out
 
 
@@ -177,15 +184,7 @@ def rank_images(images: dict[str, np.ndarray], describer, gallery: likeness.Gall
     for name, img in images.items():
         artefacts.write_image(save / f"{name}.png", img)
         f = describer.describe(img)
-        if f is None:
-            out[name] = {"face_found": False}
-            continue
-        row = {"face_found": True}
-        for feat, d in likeness.distances(f, gallery, spread).items():
-            pct, top1 = likeness.rank(d, own)
-            row[feat] = {"rank_pct": pct, "top1": top1, "d_own": float(d[own]),
-                         "d_others_median": float(np.median(np.delete(d, own)))}
-        out[name] = row
+        out[name] = {"face_found": False} if f is None else _ranked(f, gallery, spread, own)
     return out
 
 
