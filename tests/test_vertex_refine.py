@@ -156,3 +156,20 @@ def test_optimize_writes_the_offset_under_the_neutral(ict_model, ict_model_dir, 
                   "--set", "weights.identity=0", "--set", "report_identity=false", "--set", "refine.iterations=0")
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "cli" / "optimize.json").read_text())["vertex_refine"] is None
+
+
+def test_voxel_keys_group_points_as_their_cubes():
+    """One integer per cube (fast to sort): the same cubes, first samples and counts as the
+    (M, 3) integer rows, also when the cubes' range would overflow int64 (row fallback)."""
+    from hifihead.fitting import depth_surface as DS
+
+    rng = np.random.default_rng(0)
+    for P, voxel in ((rng.normal(size=(5000, 3)) * 0.02, 1e-3), (np.array([[1e9, 0, 0], [-1e9, 0, 0], [1e9, 0, 0]]), 1e-6)):
+        rows = np.floor(P / voxel).astype(np.int64)
+        _, first, inv, n = np.unique(rows, axis=0, return_index=True, return_inverse=True, return_counts=True)
+        _, first2, inv2, n2 = np.unique(DS.voxel_keys(P, voxel), return_index=True, return_inverse=True,
+                                        return_counts=True)
+        assert np.array_equal(np.sort(first), np.sort(first2))
+        assert np.array_equal(n[inv.ravel()], n2[inv2])
+        assert np.array_equal(DS.voxel_thin(P, voxel), np.sort(first))
+    assert len(DS.voxel_keys(np.zeros((0, 3)), 1e-3)) == 0

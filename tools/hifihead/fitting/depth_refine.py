@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..geometry import vertex_normals
 from ..model import package
@@ -78,6 +77,7 @@ def hair_vertices(vertices: np.ndarray, normals: np.ndarray, poses: np.ndarray, 
         inside = facing & (u >= 0) & (v >= 0) & (u < m.shape[1]) & (v < m.shape[0])
         hit[inside] |= m[v[inside], u[inside]]
     if hit.any() and margin_m > 0:
+        from scipy.spatial import cKDTree   # only with facial hair: scipy.spatial costs ~0.3 s to import
         near = cKDTree(vertices[hit]).query(vertices, distance_upper_bound=margin_m)[0]
         hit |= np.isfinite(near)
     return hit
@@ -102,8 +102,7 @@ def fused_target(V: np.ndarray, F: np.ndarray, counts: list[dict], order: list[i
         idx.append(keep)
         group.append(np.full(len(keep), g))
     idx, group = np.concatenate(idx), np.concatenate(group)
-    key = np.floor(V[idx] / voxel).astype(np.int64)
-    _, inv, n = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    _, inv, n = np.unique(DS.voxel_keys(V[idx], voxel), return_inverse=True, return_counts=True)
     return SF.Target(V[idx], normals[idx], surfaces, group, 1.0 / n[inv.ravel()])
 
 

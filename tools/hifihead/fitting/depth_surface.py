@@ -129,7 +129,21 @@ def voxel_thin(points: np.ndarray, voxel: float) -> np.ndarray:
     Overlapping views sample the same skin several times and a pixel grid samples surfaces
     seen obliquely (nose sides) sparsely: thinning to one sample per cube weighs the surface
     by area, not by how many pixels happened to see it."""
-    key = np.floor(np.asarray(points) / voxel).astype(np.int64)
-    _, first = np.unique(key, axis=0, return_index=True)
+    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
     return np.sort(first)
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """(M,) int64 key of the ``voxel``-sized cube of each point (M, 3): equal keys, equal cubes,
+    ordered as the cubes' (i, j, k) rows. One integer per point: ``np.unique`` sorts these ~10x
+    faster than the (M, 3) rows (``axis=0`` sorts them as opaque byte strings)."""
+    ijk = np.floor(np.asarray(points) / voxel).astype(np.int64)
+    if not len(ijk):
+        return np.zeros(0, np.int64)
+    ijk -= ijk.min(axis=0)
+    n = ijk.max(axis=0) + 1
+    if float(n[0]) * float(n[1]) * float(n[2]) >= 2.0 ** 62:     # points metres apart at a fine voxel
+        _, key = np.unique(ijk, axis=0, return_inverse=True)
+        return key.ravel().astype(np.int64)
+    return (ijk[:, 0] * n[1] + ijk[:, 1]) * n[2] + ijk[:, 2]
 
