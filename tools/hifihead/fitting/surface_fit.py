@@ -175,8 +175,9 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         Y = X @ R.T + t
         o = Y.mean(axis=0)
         if free:
-            G = np.einsum("mij,mj->mi", D[grp, :3, :3], G0) + D[grp, :3, 3]
-            Gn = np.einsum("mij,mj->mi", D[grp, :3, :3], Gn0)
+            Rg = D[grp, :3, :3]
+            G = np.einsum("mij,mj->mi", Rg, G0) + D[grp, :3, 3]
+            Gn = np.einsum("mij,mj->mi", Rg, Gn0)
         else:
             G, Gn = G0, Gn0
         # model -> data
@@ -204,10 +205,10 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
             # a data point of group g moves with that group's correction: d(-q . n) = -(q - o) x n . w - n . v
             for J, pts, nn, gg in ((P1, q1, n1, g1), (P2, Gk, n2, g2)):
                 rows = np.flatnonzero(gg > 0)
-                cols = 6 + 6 * (gg[rows] - 1)
                 Jg = np.hstack([-np.cross(pts[rows] - o, nn[rows]), -nn[rows]])
-                for a in range(6):
-                    J[rows, cols + a] = Jg[:, a]
+                Jv = J[:, 6:].reshape(len(J), free, 6)            # a view: group g's 6 columns at [:, g - 1]
+                assert np.may_share_memory(Jv, J)
+                Jv[rows, gg[rows] - 1] = Jg
         r2 = -((P - Gk) * n2).sum(axis=1)
         history.append(1e3 * float(np.abs(r2).mean()) if len(r2) else float("nan"))
         w1 = reverse_weight * l1_delta_m / np.sqrt(r1 ** 2 + l1_delta_m ** 2)
