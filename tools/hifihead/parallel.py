@@ -1,8 +1,10 @@
 """Process pools for the stages that fan work out over frames (simulator, landmark detection),
-and a one-thread read-ahead for the stages that stream frames (ingest)."""
+a one-thread read-ahead for the stages that stream frames (ingest), and single-threaded BLAS
+for the stages whose matrices are small or tall and skinny."""
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import sys
 from collections import deque
@@ -52,3 +54,17 @@ def read_ahead(fn: Callable[[T], R], items: Iterable[T], ahead: int = 2) -> Iter
         finally:
             for f in pending:
                 f.cancel()
+
+
+def one_blas_thread():
+    """Context: numpy's and scipy's OpenBLAS with one thread. For stages whose products are small
+    or tall and skinny ((N, 3) pixels or vertices times a 3 x 3 or K-column matrix): OpenBLAS's
+    worker threads only spin on them, against the other processes of a loaded 2-core machine
+    (fit-init's shape fit 1.25 s with two threads vs 0.16-0.24 s with one; hair's CIELAB of four
+    views 0.38 vs 0.15 CPU s, the same bytes; complete-head 2.0 vs 1.7 CPU s). Without
+    threadpoolctl: unchanged (a speed-up only)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=1, user_api="blas")

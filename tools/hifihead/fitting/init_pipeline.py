@@ -5,7 +5,6 @@ See ``stages/fit_init.py`` for the output folder layout.
 
 from __future__ import annotations
 
-import contextlib
 import time
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from ..color import srgb_decode, srgb_encode
 from ..errors import InputError
 from ..geometry import vertex_normals
 from ..model import package
+from ..parallel import one_blas_thread as _one_blas_thread   # small K x 3L matrices
 from ..render.uv import nearest_inside_approx
 from . import landmarks as L
 from . import shape_init, texture_init
@@ -38,18 +38,6 @@ def view_landmarks(views: list[dict], model: package.MorphableModel) -> list[sha
         use = FRONT_CONTOUR if v["group"] == "front" else np.arange(17)
         out.append(shape_init.ViewLandmarks(v["group"], fixed, contour, use))
     return out
-
-
-def _one_blas_thread():
-    """Single-threaded BLAS for this stage: its matrices are small (K x 3L with K ~ 100,
-    L ~ 1000), and OpenBLAS's worker threads cost more than they gain; on a loaded 2-core
-    machine they spin against other processes (the shape fit measured 1.25 s with two
-    threads, 0.16-0.24 s with one)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:                      # optional: only a speed-up
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
 
 
 def run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None = None,

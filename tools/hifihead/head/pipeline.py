@@ -16,6 +16,7 @@ from .. import artefacts
 from ..color import srgb_decode, srgb_encode
 from ..errors import InputError
 from ..model import package
+from ..parallel import one_blas_thread
 from . import accessories, complete, iris, textures
 from .model import load as load_head_model
 from .templates import LASH_TILE
@@ -124,6 +125,12 @@ def _png(img: np.ndarray) -> np.ndarray:
 def run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_dir: Path, head_dir: Path,
         settings: Settings = Settings()) -> dict[str, Any]:
     """Complete the head and write OUT; returns head.json's document."""
+    with one_blas_thread():         # (N, 3) vertex and texel products: OpenBLAS threads only spin
+        return _run(views_dir, optimize_dir, maps_dir, out, model_dir, head_dir, settings)
+
+
+def _run(views_dir: Path, optimize_dir: Path, maps_dir: Path, out: Path, model_dir: Path, head_dir: Path,
+         settings: Settings) -> dict[str, Any]:
     t0, c0 = time.perf_counter(), time.process_time()
     timings: dict[str, float] = {}
     for d, what in ((views_dir, "views"), (optimize_dir, "optimize")):

@@ -49,6 +49,7 @@ def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, forc
     from ..hair import colour as hair_colour
     from ..hair import estimate, fit, library, preview, shells
     from ..model import package
+    from ..parallel import one_blas_thread
 
     t0 = time.perf_counter()
     model = package.load(model_dir)
@@ -74,7 +75,8 @@ def hair(views, rig, out, library_dir, optimize_dir, model_dir, resolution, forc
         notes.append(f"hair library unusable, bald fallback: {e}")
     seg = estimate.PersonSegmenter()
     try:
-        analyses = estimate.analyse_views(view_list, head, [seg(v.color) for v in view_list])
+        with one_blas_thread():     # per-pixel (N, 3) colour products: OpenBLAS threads only spin
+            analyses = estimate.analyse_views(view_list, head, [seg(v.color) for v in view_list])
     finally:
         seg.close()
     t_masks = time.perf_counter()
