@@ -79,6 +79,7 @@ optimize:
   refine:                  # after Adam: robust Gauss-Newton of identity + rigid to the fused depth
     iterations: 10         # 0 switches it off
     feature_weight: 3.0    # nose, mouth and eye regions count this much
+    terrace_blur: true     # terraced (Portrait) depth: its blur and terraces forward-modelled (false: off)
   vertex_refine:           # last: per-vertex offset of the face toward the fused depth (beyond the basis)
     enabled: true          # false (or hifihead optimize --no-vertex-refine) keeps the basis shape
     smooth: 30.0           # thin-plate weight of the offset (h in mm)

@@ -63,6 +63,46 @@ def test_smoothed_terraces_are_found_and_their_pixels_count_as_fewer_samples():
     assert Q.correlation_area(smooth, np.ones((80, 80), bool)) > 4.0       # a 1-px blur shares errors: ~5.6
 
 
+def _bumpy_face_depth(n: int = 200) -> np.ndarray:
+    """(n, n) metres: the slanted surface of ``_slanted_face_depth`` scaled to a face's depth
+    range, with a nose-like bump (curvature the blur rounds)."""
+    z, _ = _slanted_face_depth(n)
+    v, u = np.mgrid[0:n, 0:n] / n
+    return (0.45 + 4 * (z - 0.45) - 0.02 * np.exp(-((u - 0.5) ** 2 + (v - 0.5) ** 2) / 0.02)).astype(np.float32)
+
+
+def test_the_blur_after_quantisation_is_found_from_the_terraces():
+    z = _bumpy_face_depth()
+    m = np.ones(z.shape, bool)
+    raw = portrait_depth(z, 1.1e-3, 0.0) * 1e3
+    for sigma in (0.5, 1.0, 1.5):
+        d = portrait_depth(z, 1.1e-3, sigma) * 1e3
+        q, o = Q.terrace_grid(d[m], 1.15)                        # a step 4.5 % off is refined
+        assert abs(q - 1.1) < 0.01 and np.abs(Q.quantise(raw, q, o) - raw).max() < 0.1, (q, o)   # the grid
+        est = Q.terrace_blur_px(d, m, m, q, o)
+        assert abs(est - sigma) < 0.1 * sigma, (sigma, est)      # achieved within 2 %
+    assert Q.terrace_blur_px(raw, m, m, *Q.terrace_grid(raw[m], 1.1)) < 0.3
+
+
+def test_the_blur_offset_undoes_what_the_filter_did_to_the_models_depth():
+    from hifihead.fitting.terrace_blur import Terraces, blur_offset
+    z = _bumpy_face_depth().astype(np.float64)
+    blurred = portrait_depth(z.astype(np.float32), 1e-7, 1.0).astype(np.float64)       # no terraces
+    d = portrait_depth(z.astype(np.float32), 1.1e-3, 1.0).astype(np.float64)
+    t = Terraces(1.1e-3, 0.0, 1.0)
+    inner = np.zeros(z.shape, bool)
+    inner[10:-10, 10:-10] = True
+
+    def err_mm(x):
+        return 1e3 * float(np.abs(x - z)[inner].mean())
+
+    # with the model at the truth the forward model undoes the filter: the blur's (achieved
+    # 0.0054 -> 0.00003 mm), and on terraces the quantisation's too (0.059 -> 0.0001 mm)
+    assert err_mm(blurred + blur_offset(blurred, z, t, quantised=False)) < 0.05 * err_mm(blurred)
+    assert err_mm(d + blur_offset(d, z, t, quantised=True)) < 0.05 * err_mm(d)
+    assert not blur_offset(d, np.zeros_like(z), t, quantised=True).any()        # where no model is drawn
+
+
 def test_geman_mcclure_weights_stop_outliers_pulling():
     from hifihead.fitting.surface_fit import geman_mcclure
     r = np.array([0.0, 1.0, 8.0])
@@ -163,18 +203,16 @@ def errors(ict_model, ict_model_dir, scenes, tmp_path_factory):
 
 
 # Measured on this 96-px scene (mm, front-camera face error; scripts/eval_robust_knobs.py), with
-# the geometry-first schedule: clean 0.16, smile 0.18 (1.13x), Portrait-style depth 0.47 (2.9x),
-# beard 0.55 (3.5x; facial hair keeps the joint schedule). With the joint schedule alone: clean
-# 0.52, beard 0.55, smile 0.44, portrait 0.58 (0.77 before the depth weight counted the terraces'
-# correlated quantisation error). The two ratios are unmet because clean improved 3x.
+# the geometry-first schedule: clean 0.16, smile 0.18 (1.13x), Portrait-style depth 0.17 (1.08x;
+# 0.47 = 2.9x before the terraces' blur and quantisation were forward-modelled in the depth
+# refinement), beard 0.55 (3.5x; facial hair keeps the joint schedule). With the joint schedule
+# alone: clean 0.52, beard 0.55, smile 0.44, portrait 0.58. The beard's ratio is unmet because
+# clean improved 3x.
 _BEARD = pytest.mark.xfail(strict=True, reason="issue 14: clean fits improved 3x (geometry first); the beard's "
                            "joint schedule is unchanged")
-_PORTRAIT = pytest.mark.xfail(strict=True, reason="issues 14/15: clean fits improved 3x (geometry first); "
-                              "terraced depth improved less (0.58 -> 0.47 mm, 2.9x clean)")
 
 
-@pytest.mark.parametrize("knob", [pytest.param("portrait", marks=_PORTRAIT), pytest.param("beard", marks=_BEARD),
-                                  "smile"])
+@pytest.mark.parametrize("knob", ["portrait", pytest.param("beard", marks=_BEARD), "smile"])
 def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, errors, knob):
     clean, _ = errors["clean"]
     err, doc = errors[knob]
@@ -190,7 +228,7 @@ def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, e
         assert doc["settings"]["expressions"] == []
 
 
-@pytest.mark.parametrize("knob,bound", [("clean", 1.0), ("portrait", 1.2), ("beard", 1.1), ("smile", 0.9)])
+@pytest.mark.parametrize("knob,bound", [("clean", 1.0), ("portrait", 0.45), ("beard", 1.1), ("smile", 0.9)])
 def test_each_difficulty_stays_near_its_measured_error(errors, knob, bound):
     """Regression guard at ~2x of what is achieved (see above)."""
     assert errors[knob][0] < bound, errors[knob][0]
@@ -207,6 +245,10 @@ def test_quality_block_and_depth_weights(errors):
     # terraced depth: a step, correlated errors and the lower weight, all found from the depth
     assert all(d["step_mm"] > 0.9 and d["correlation_px"] > 2.0 and d["depth_weight"] < 0.5
                for d in doc["quality"]["depth"])                   # achieved 1.10-1.12, 2.7-3.0, 0.34-0.37
+    # the refinement found the terraces' grid and blur (the simulator's 1.1 mm, 1 px) in every view
+    views = doc["refine"]["terrace_blur"]["views"]
+    assert all(abs(t["step_m"] - 1.1e-3) < 0.03e-3 and abs(t["blur_px"] - 1.0) < 0.15 for t in views), views
+    assert "terrace_blur" not in errors["clean"][1]["refine"]
 
 
 def test_one_noisy_view_cannot_bend_the_face(ict_model, ict_model_dir, tmp_path):

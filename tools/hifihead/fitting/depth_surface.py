@@ -98,16 +98,19 @@ def _crop_to(depth: np.ndarray, K: Intrinsics, points: np.ndarray, margin_m: flo
 
 
 def fused_depth(root: Path, views: list[dict], view_to_frame: list[np.ndarray], near: Surface,
-                crop_m: float = 0.02, max_jump: float = 0.006, drop: list[np.ndarray | None] | None = None
-                ) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+                crop_m: float = 0.02, max_jump: float = 0.006, drop: list[np.ndarray | None] | None = None,
+                offsets: list[np.ndarray | None] | None = None) -> tuple[np.ndarray, np.ndarray, list[dict]]:
     """Every view's depth, triangulated, moved into one frame by its (4, 4) ``view_to_frame``
     and cropped to within ``crop_m`` of ``near`` (that frame): vertices (M, 3), triangles (F, 3),
     per-view counts. ``drop``: per view, None or an (H, W) bool mask of depth pixels to leave
-    out (facial hair)."""
+    out (facial hair); ``offsets``: per view, None or (H, W) metres added to its valid depth
+    (``terrace_blur.offsets``)."""
     vs, ts, counts, offset = [], [], [], 0
     for i, (v, to_frame) in enumerate(zip(views, view_to_frame)):
         to_frame = np.asarray(to_frame, np.float64)
         depth, K = read_depth(root, v)
+        if offsets is not None and offsets[i] is not None and offsets[i].shape == depth.shape:
+            depth = np.where(depth > 0, depth + offsets[i], 0.0)
         if drop is not None and drop[i] is not None and drop[i].shape == depth.shape:
             depth = np.where(drop[i], 0, depth)
         depth, K = _crop_to(depth, K, rigid.apply(np.linalg.inv(to_frame), near.vertices), crop_m)

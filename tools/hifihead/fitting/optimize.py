@@ -1001,7 +1001,8 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
                                         rs if views_move is None else dataclasses.replace(rs, views_move=views_move),
                                         drop=[v.hair_mask_depth for v in views], exclude=exclude,
                                         noise_mm=q if exclude is not None else None,   # outliers: hair
-                                        expressions=None if expr_basis is None else (expr_basis, e.mean(0)))
+                                        expressions=None if expr_basis is None else (expr_basis, e.mean(0)),
+                                        steps_mm=[dq.step_mm for dq in pb.depth_quality])
             except InputError as err:       # e.g. depth almost all holes: keep Adam's result
                 notes.append(f"depth refinement skipped: {err}")
                 return c, T, None, None

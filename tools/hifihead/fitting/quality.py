@@ -28,6 +28,10 @@ Depth quality (``depth_quality``), per view, from the depth itself:
   a sample per pixel (effective sample count); the depth refinement, which samples the depth
   about every millimetre, counts terrace_mm / its sample spacing the same way.
 
+Terraces smoothed after quantisation (``terrace_grid``, ``terrace_blur_px``): the grid's step
+and offset from the phase coherence, and the blur that moved values off the grid (the depth
+refinement forward-models both, ``fitting.terrace_blur``).
+
 Fit quality (``landmark_error``, ``coefficient_stats``): inner-landmark reprojection error in
 pixels and in % of the inter-ocular distance, and the size of the identity coefficients in
 standard deviations.
@@ -233,3 +237,64 @@ def coefficient_stats(c: np.ndarray, limit_sd: float = 3.0) -> dict:
         return {"norm_sd": 0.0, "rms_sd": 0.0, "max_abs_sd": 0.0, "beyond_limit": 0, "limit_sd": limit_sd}
     return {"norm_sd": float(np.linalg.norm(c)), "rms_sd": float(np.sqrt(np.mean(c * c))),
             "max_abs_sd": float(np.abs(c).max()), "beyond_limit": int((np.abs(c) > limit_sd).sum()), "limit_sd": limit_sd}
+
+
+def normalized_blur(z: np.ndarray, valid: np.ndarray, sigma_px: float) -> np.ndarray:
+    """Gaussian blur of ``z`` (H, W) over its ``valid`` pixels only (normalised convolution: a
+    phone's or select-frames' depth filter gives invalid pixels no weight); (H, W), 0 outside."""
+    if sigma_px <= 0:
+        return np.where(valid, z, 0.0)
+    w = cv2.GaussianBlur(valid.astype(np.float64), (0, 0), sigma_px)
+    out = cv2.GaussianBlur(np.where(valid, z, 0.0).astype(np.float64), (0, 0), sigma_px) / np.maximum(w, 1e-9)
+    return np.where(valid, out, 0.0)
+
+
+def _coherence(z: np.ndarray, q: float) -> complex:
+    return complex(np.exp(2j * np.pi * z / q).mean())
+
+
+def terrace_grid(values_mm: np.ndarray, step_mm: float, spread: float = 0.05) -> tuple[float, float]:
+    """(step, offset) mm of the quantisation grid offset + k step of depth values (M,): the
+    step refined to the phase coherence's peak within ``spread`` of ``step_mm`` (the coherence
+    falls off fast with a step a few % off: the phase drifts over the face's depth range), the
+    offset its phase."""
+    grid = step_mm * np.linspace(1 - spread, 1 + spread, 101)
+    q = float(grid[np.argmax([abs(_coherence(values_mm, g)) for g in grid])])
+    return q, float(q * np.angle(_coherence(values_mm, q)) / (2 * np.pi))
+
+
+def quantise(z: np.ndarray, step: float, offset: float) -> np.ndarray:
+    """Values (any shape) rounded to the grid offset + k step."""
+    return offset + step * np.round((z - offset) / step)
+
+
+def terrace_blur_px(depth_mm: np.ndarray, valid: np.ndarray, use: np.ndarray, step_mm: float, offset_mm: float,
+                    max_px: float = 3.0) -> float:
+    """Gaussian sigma (pixels) by which terraces on the grid ``offset_mm + k step_mm``
+    (``terrace_grid``) were smoothed after quantisation.
+
+    Raw terraces put every value on the grid (phase coherence |mean exp(2 pi i z / q)| = 1); the
+    blur moves the values near each riser off it, the more the wider the blur is against the
+    terraces. The face's own terrace widths are kept by a smooth stand-in of its surface (the
+    depth blurred by one median terrace width, which leaves no ripple), re-quantised on the
+    grid and blurred by candidate sigmas; the sigma whose coherence matches the measured one is
+    the estimate (linear between a 0.125 px grid; 0 when the terraces are raw, ``max_px`` at
+    most). depth_mm, valid, use: (H, W); ``use`` the face pixels."""
+    use = use & valid
+    if step_mm <= 0 or use.sum() < 500:
+        return 0.0
+    z = np.where(valid, depth_mm, 0.0).astype(np.float64)
+    gy, gx = np.gradient(np.where(valid, z, np.nan))
+    g = np.hypot(gx, gy)[use]
+    g = g[np.isfinite(g) & (g < 10.0 * step_mm)]
+    width = step_mm / max(float(np.median(g)), 1e-6) if len(g) else 3.0
+    raw = quantise(normalized_blur(z, valid, float(np.clip(width, 2.0, 12.0))), step_mm, offset_mm)
+    sig = np.arange(0.0, max_px + 1e-9, 0.125)
+    pred = np.array([abs(_coherence(normalized_blur(raw, valid, s)[use], step_mm)) for s in sig])
+    m = abs(_coherence(z[use], step_mm))
+    below = np.flatnonzero(pred <= m)
+    if not len(below) or below[0] == 0:
+        return float(max_px) if not len(below) else 0.0
+    i = below[0]
+    t = (pred[i - 1] - m) / max(pred[i - 1] - pred[i], 1e-12)
+    return float(sig[i - 1] + t * (sig[i] - sig[i - 1]))

@@ -51,6 +51,15 @@ class Refine:
     hair_margin_mm: float = 5.0          # model vertices this close to ones under facial hair get no pairs
     expression_sigma_mm: float = 5.0     # prior sigma of the expression weights fitted with the identity
                                          # (when expressions are on; 10 x sigma_mm as Adam's 100 x weight)
+    terrace_blur: bool = True            # views whose depth quality found terraces: their grid and blur are
+                                         # estimated and forward-modelled (fitting/terrace_blur.py, test
+                                         # scene 0.47 -> 0.17 mm); depth without terraces is never touched
+    terrace_blur_passes: int = 4         # solves with the forward model after the first (3 / 4 / 5: 0.151 /
+                                         # 0.172 / 0.173 mm; 2: 0.217)
+    terrace_blur_near_mm: float = 5.0    # the blur is estimated on depth this close to the placed model
+    terrace_blur_quantised: bool = True  # the terraces too: d ~ G * Q(z_model) (false: d ~ G * z_model)
+    terrace_model_normals: bool = True   # terraced views' samples paired along the model's normal (their own
+                                         # normals follow the terraces)
 
 
 @dataclass

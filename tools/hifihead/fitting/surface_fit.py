@@ -39,7 +39,9 @@ class Target:
 
     points (M, 3) and unit normals (M, 3): the samples to explain (data -> model pairs);
     surfaces: the same data as meshes, one per group (model -> data pairs); group: (M,) the
-    group of each sample (None: one group); weights: (M,) per-sample weights (None: 1).
+    group of each sample (None: one group); weights: (M,) per-sample weights (None: 1);
+    model_normal: (M,) bool, samples whose own normal is not to be trusted (terraced depth):
+    their residual is taken along the model's normal at the closest point (None: none).
     Groups are parts of the data that may move rigidly against each other (the views of a
     capture, whose relative poses are estimates): with ``fit(..., move_groups=True)`` every
     group but group 0 gets its own rigid correction.
@@ -50,6 +52,7 @@ class Target:
     surfaces: list[Surface | None]
     group: np.ndarray | None = None
     weights: np.ndarray | None = None
+    model_normal: np.ndarray | None = None
 
 
 @dataclass
@@ -194,6 +197,8 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         tri = tris[c2.triangle[keep2]]                                  # (m, 3)
         bary = c2.bary[keep2]
         n2 = Gn[keep2] * np.sign((Gn[keep2] * c2.normal[keep2]).sum(axis=1, keepdims=True) + 1e-12)
+        if target.model_normal is not None:
+            n2 = np.where(target.model_normal[keep2, None], c2.normal[keep2], n2)
         P = np.einsum("mj,mjd->md", bary, Y[tri])
         Gk, g2 = G[keep2], grp[keep2]
         S2 = _normal_rows(tri, bary, n2 @ R, nv)
