@@ -66,8 +66,9 @@ texture:
 optimize:
   model: models/ict        # shape basis of fit-init and optimize (or build_3dmm.out, e.g. models/augmented)
   geometry_first:          # Gauss-Newton geometry first, then albedo + light solved and polished by Adam
-    enabled: true          # false: the joint Adam loop of `iterations` steps (slower; facial hair always takes it)
+    enabled: true          # false: the joint Adam loop of `iterations` steps (slower)
     iterations: 20         # Adam steps of the polish
+    facial_hair: true      # also for captures with facial hair (false: they take the joint loop)
   iterations: 150          # joint Adam steps (geometry_first.enabled false)
   lr: 0.05                 # Adam, x lr_decay every lr_decay_every steps (paper)
   crop_size: 300
@@ -79,6 +80,7 @@ optimize:
   refine:                  # after Adam: robust Gauss-Newton of identity + rigid to the fused depth
     iterations: 10         # 0 switches it off
     feature_weight: 3.0    # nose, mouth and eye regions count this much
+    hair_bound_mm: 15.0    # within this of facial hair the depth only bounds the skin from outside (0: off)
   vertex_refine:           # last: per-vertex offset of the face toward the fused depth (beyond the basis)
     enabled: true          # false (or hifihead optimize --no-vertex-refine) keeps the basis shape
     smooth: 30.0           # thin-plate weight of the offset (h in mm)

@@ -70,6 +70,31 @@ def test_geman_mcclure_weights_stop_outliers_pulling():
     assert w[0] == 1.0 and w[1] == pytest.approx(0.25) and r[2] * w[2] < 0.02      # L1 would pull with 1
 
 
+def test_outer_bound_lets_hair_stand_in_front_of_the_skin_but_not_the_model():
+    """A flat patch whose target carries a 3 mm bump of 'hair' (the patch's one mode): two-sided
+    pairs follow the hair, one-sided ones (the target an outer bound) leave the skin flat, and
+    from a start in front of the hair they pull the model back behind it."""
+    from hifihead.fitting import surface_fit as SF
+    from hifihead.geometry import vertex_normals
+    from hifihead.register.surface import Surface
+    n = 25
+    gx, gy = np.meshgrid(np.linspace(-0.03, 0.03, n), np.linspace(-0.03, 0.03, n))
+    V = np.stack([gx.ravel(), gy.ravel(), np.zeros(n * n)], 1)
+    i = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None, :]).ravel()
+    F = np.concatenate([np.stack([i, i + 1, i + n + 1], 1), np.stack([i, i + n + 1, i + n], 1)])   # normals +z
+    r = np.hypot(V[:, 0], V[:, 1])
+    basis = np.zeros((1, n * n, 3))
+    basis[0, :, 2] = 1e-3 * np.exp(-0.5 * (r / 0.008) ** 2)         # 1 mm bump per unit
+    H = V + 3.0 * basis[0]
+    target = SF.Target(H, vertex_normals(H, F), [Surface(H, F)])
+    for c0 in (0.0, 5.0):
+        def fit(bound):
+            return SF.fit(V, basis, F, target, np.eye(4), np.array([c0]), iterations=15, l1_delta_m=5e-4,
+                          sigma_m=3e-3, outer_bound=bound).coefficients[0]
+        assert fit(None) > 1.5                          # follows the hair: achieved 2.11
+        assert abs(fit(r < 0.02)) < 0.1, c0             # the skin: achieved 0.02 from both starts
+
+
 def test_hair_vertices_are_the_ones_under_the_mask_grown_in_model_space():
     from hifihead.fitting.depth_refine import hair_vertices
     x = np.linspace(-0.05, 0.05, 11)
@@ -164,17 +189,15 @@ def errors(ict_model, ict_model_dir, scenes, tmp_path_factory):
 
 # Measured on this 96-px scene (mm, front-camera face error; scripts/eval_robust_knobs.py), with
 # the geometry-first schedule: clean 0.16, smile 0.18 (1.13x), Portrait-style depth 0.47 (2.9x),
-# beard 0.55 (3.5x; facial hair keeps the joint schedule). With the joint schedule alone: clean
-# 0.52, beard 0.55, smile 0.44, portrait 0.58 (0.77 before the depth weight counted the terraces'
-# correlated quantisation error). The two ratios are unmet because clean improved 3x.
-_BEARD = pytest.mark.xfail(strict=True, reason="issue 14: clean fits improved 3x (geometry first); the beard's "
-                           "joint schedule is unchanged")
+# beard 0.039 (0.24x: one-sided depth pairs near the hair, two rounds; 0.67 with the joint
+# schedule it took before, 1.68 geometry first without the one-sided band). With the joint
+# schedule alone: clean 0.52, smile 0.44, portrait 0.58 (0.77 before the depth weight counted the
+# terraces' correlated quantisation error). The Portrait ratio is unmet because clean improved 3x.
 _PORTRAIT = pytest.mark.xfail(strict=True, reason="issues 14/15: clean fits improved 3x (geometry first); "
                               "terraced depth improved less (0.58 -> 0.47 mm, 2.9x clean)")
 
 
-@pytest.mark.parametrize("knob", [pytest.param("portrait", marks=_PORTRAIT), pytest.param("beard", marks=_BEARD),
-                                  "smile"])
+@pytest.mark.parametrize("knob", [pytest.param("portrait", marks=_PORTRAIT), "beard", "smile"])
 def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, errors, knob):
     clean, _ = errors["clean"]
     err, doc = errors[knob]
@@ -182,7 +205,8 @@ def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, e
     assert err <= 1.3 * clean, (knob, err, clean, init)
     if knob == "beard":
         assert any(d["facial_hair_pixels"] > 0 for d in doc["quality"]["depth"])
-        assert doc["refine"]["hair_vertices_excluded"] > 0
+        assert doc["refine"]["hair_vertices_excluded"] > 0 and doc["refine"]["hair_vertices_bounded"] > 0
+        assert doc["refine"]["rounds"] == 2 and not any("joint Adam schedule" in n for n in doc["notes"])
     if knob == "smile":       # the landmarks showed the smile: expressions absorbed it, not the identity
         assert doc["settings"]["expressions"] and min(doc["views_used"][0]["expressions"][e]
                                                       for e in ("mouthSmile_L", "mouthSmile_R")) > 0.15
@@ -190,7 +214,7 @@ def test_each_difficulty_keeps_the_fit_within_1_3x_of_clean(ict_model, scenes, e
         assert doc["settings"]["expressions"] == []
 
 
-@pytest.mark.parametrize("knob,bound", [("clean", 1.0), ("portrait", 1.2), ("beard", 1.1), ("smile", 0.9)])
+@pytest.mark.parametrize("knob,bound", [("clean", 1.0), ("portrait", 1.2), ("beard", 0.1), ("smile", 0.9)])
 def test_each_difficulty_stays_near_its_measured_error(errors, knob, bound):
     """Regression guard at ~2x of what is achieved (see above)."""
     assert errors[knob][0] < bound, errors[knob][0]

@@ -110,7 +110,7 @@ def fused_target(V: np.ndarray, F: np.ndarray, counts: list[dict], order: list[i
 def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
            identity: np.ndarray, s: Refine, drop: list[np.ndarray | None] | None = None,
            exclude: np.ndarray | None = None, noise_mm: float | None = None,
-           expressions: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
+           outer_bound: np.ndarray | None = None, expressions: tuple[np.ndarray, np.ndarray] | None = None) -> RefineResult:
     """Refine ``identity`` (K,) and the views' ``poses`` (B, 4, 4 model -> camera; ``views``
     are their views.json entries, ``front`` the reference) on the views' depth, less the
     pixels of ``drop`` (per view None or an (H, W) bool mask on its depth grid: facial hair),
@@ -145,7 +145,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     res = SF.fit(mu, basis, rtris, target, T_front, start, iterations=s.iterations, sigma_m=sigma,
                  max_distance=s.max_distance_mm * 1e-3, l1_delta_m=s.l1_delta_mm * 1e-3,
                  reverse_weight=s.reverse_weight, vertex_weight=vw, tol=s.tolerance, move_groups=s.views_move,
-                 outlier_scale=noise_mm * 1e-3 if robust else None, outlier_k=s.outlier_k)
+                 outlier_scale=noise_mm * 1e-3 if robust else None, outlier_k=s.outlier_k,
+                 outer_bound=None if outer_bound is None else outer_bound[region])
     correction = res.transform @ np.linalg.inv(T_front)                 # in the front camera
     # view b's depth now sits at D_b to_front_b in the front frame: model -> view b follows
     Dv = res.corrections[np.argsort(order)]                           # per view, in the views' order
@@ -161,7 +162,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
             "depth_samples": int(len(target.points)), "fused_depth": counts, "view_corrections": view_moves,
             "correction_deg": rigid.rotation_angle_deg(correction), "correction_mm": moved_mm(correction),
             "identity_change": float(np.linalg.norm(res.coefficients[:k] - identity)),
-            "hair_vertices_excluded": int(exclude[region].sum()) if exclude is not None else 0}
+            "hair_vertices_excluded": int(exclude[region].sum()) if exclude is not None else 0,
+            "hair_vertices_bounded": int(outer_bound[region].sum()) if outer_bound is not None else 0}
     expression = None
     if expressions is not None:
         expression = np.maximum(res.coefficients[k:], 0.0)       # blendshape weights are >= 0

@@ -39,6 +39,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -990,17 +991,35 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             expr_basis = model.expressions[[model.expression_names.index(e) for e in s.expressions]]
 
         def refine_fn(c, T, e, views_move=None):
-            exclude = None
+            # with facial hair, refine.hair_rounds in a row: the hair's model vertices come from
+            # projecting the model at its pose, which fit-init can leave far off (9 mm)
+            rounds = rs.hair_rounds if any(v.hair_zone is not None for v in views) else 1
+            out = (c, T, None, None)
+            for i in range(rounds):
+                if out[3] is not None:
+                    e = np.broadcast_to(out[3], e.shape)
+                r = refine_once(out[0], out[1], e, views_move)
+                if r[2] is None:        # this round could not run: keep the last that did
+                    break
+                out = r
+                out[2]["rounds"] = i + 1
+            return out
+
+        def refine_once(c, T, e, views_move=None):
+            exclude = bound = None
             if any(v.hair_zone is not None for v in views):
                 X = model.shape(c)
-                exclude = depth_refine.hair_vertices(X, vertex_normals(X, np.asarray(model.triangles)), T,
-                                                     np.stack([v.intrinsics for v in views]),
-                                                     [v.hair_zone for v in views], rs.hair_margin_mm * 1e-3)
+                near_hair = partial(depth_refine.hair_vertices, X, vertex_normals(X, np.asarray(model.triangles)), T,
+                                    np.stack([v.intrinsics for v in views]), [v.hair_zone for v in views])
+                exclude = near_hair(rs.hair_margin_mm * 1e-3)
+                if rs.hair_bound_mm > 0:
+                    bound = near_hair(rs.hair_bound_mm * 1e-3)
             try:
                 r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c,
                                         rs if views_move is None else dataclasses.replace(rs, views_move=views_move),
                                         drop=[v.hair_mask_depth for v in views], exclude=exclude,
                                         noise_mm=q if exclude is not None else None,   # outliers: hair
+                                        outer_bound=bound,
                                         expressions=None if expr_basis is None else (expr_basis, e.mean(0)))
             except InputError as err:       # e.g. depth almost all holes: keep Adam's result
                 notes.append(f"depth refinement skipped: {err}")
@@ -1008,11 +1027,11 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             return r.identity, r.poses, r.info, r.expression
     res = None
     hair = any(v.hair_mask is not None and v.hair_mask.any() for v in views)
-    if s.geometry_first.enabled and refine_fn is not None and hair:
-        # facial hair: from fit-init's start the robust depth fit settles the chin on the beard
-        # (test scene: 1.68 mm vs 0.55); Adam's landmarks and silhouette first keep it on the skin
+    geometry_first = s.geometry_first.enabled and refine_fn is not None
+    if geometry_first and hair and not s.geometry_first.facial_hair:
         notes.append("geometry first: facial hair found, the joint Adam schedule instead")
-    if s.geometry_first.enabled and refine_fn is not None and not hair:
+        geometry_first = False
+    if geometry_first:
         res = optimise_geometry_first(pb, params, s, alb_mean, alb_basis, ident,
                                       lambda c, T, e: refine_fn(c, T, e, views_move=True), progress=progress)
         if res is None:             # the depth refinement could not run (its note says why)

@@ -49,6 +49,11 @@ class Refine:
                                          # facial hair was found; 0: L1 weights only (on eval-test
                                          # pop5000-00 without hair it let a region stay 13 mm off)
     hair_margin_mm: float = 5.0          # model vertices this close to ones under facial hair get no pairs
+    hair_bound_mm: float = 15.0          # ... and those this close one-sided pairs: the depth there is only
+                                         # an outer bound of the skin (hair the mask missed, e.g. over the
+                                         # lips it leaves out, stands in front); 0: two-sided pairs
+    hair_rounds: int = 2                 # with facial hair: fits, each finding the hair's vertices at the
+                                         # last one's pose (1: at the start's; fit-init can be 9 mm off)
     expression_sigma_mm: float = 5.0     # prior sigma of the expression weights fitted with the identity
                                          # (when expressions are on; 10 x sigma_mm as Adam's 100 x weight)
 
@@ -81,8 +86,8 @@ class GeometryFirst:
     are solved on that fixed geometry (alternating IRLS, ``fitting.appearance``) and polished by
     a short Adam phase with the whole objective. ``enabled: false``: the joint Adam loop of
     ``iterations`` steps, then the refinement (the schedule before issue 14; single views with
-    expressions, fits without depth and captures with facial hair always take it: from
-    fit-init's start the robust depth fit settles a chin on the beard)."""
+    expressions and fits without depth always take it, captures with facial hair with
+    ``facial_hair: false``)."""
 
     enabled: bool = True
     solve_iterations: int = 4            # alternating light / albedo IRLS solves
@@ -90,6 +95,8 @@ class GeometryFirst:
     lr_scale: float = 0.2                # their learning rates: lr and sh_lr x this (a polish
                                          # from the solved optimum, not a search)
     identity_every: int = 10             # identity-network gradient refreshed every k steps
+    facial_hair: bool = True             # also when facial hair was found (with refine.hair_bound_mm
+                                         # 0 the chin settled on the beard: test scene 1.68 mm)
 
 
 @dataclass
@@ -261,9 +268,9 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
     r = s.refine
     if r.iterations < 0 or r.tolerance < 0 or r.feature_weight <= 0 or r.l1_delta_mm <= 0 or r.reverse_weight < 0 or r.sigma_mm < 0 \
             or r.voxel_mm <= 0 or r.max_distance_mm <= 0 or r.crop_mm <= 0 or r.outlier_k < 0 or r.hair_margin_mm < 0 \
-            or r.expression_sigma_mm <= 0 or s.facial_hair_margin < 0:
-        raise ValueError("refine: iterations, tolerance, reverse_weight, sigma_mm, outlier_k, hair_margin_mm >= 0; "
-                         "the other values > 0; facial_hair_margin >= 0")
+            or r.hair_bound_mm < 0 or r.hair_rounds < 1 or r.expression_sigma_mm <= 0 or s.facial_hair_margin < 0:
+        raise ValueError("refine: iterations, tolerance, reverse_weight, sigma_mm, outlier_k, hair_margin_mm, "
+                         "hair_bound_mm >= 0; hair_rounds >= 1; the other values > 0; facial_hair_margin >= 0")
     vr = s.vertex_refine
     if vr.iterations < 1 or vr.smooth < 0 or vr.ridge < 0 or vr.l1_delta_mm <= 0 or vr.reverse_weight < 0 \
             or vr.voxel_mm <= 0 or vr.max_distance_mm <= 0 or vr.crop_mm <= 0 or vr.pose_ridge <= 0:

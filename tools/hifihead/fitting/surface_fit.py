@@ -17,7 +17,10 @@ or on an open boundary do not count. With ``outlier_scale`` the weights are also
 (s^2 / (r^2 + s^2))^2 with s = max(outlier_scale, 1.4826 x the median |r| of the data -> model
 pairs) x ``outlier_k``: a pair many noise levels off (hair in front of the skin, a stray
 surface) stops pulling instead of pulling with L1's constant force; the scale follows the
-residuals down as the fit converges, never below the depth's own noise.
+residuals down as the fit converges, never below the depth's own noise. With ``outer_bound``
+the target is only an upper bound of the surface at some model vertices (near facial hair the
+camera may see hair, and the skin lies behind it): a pair there pulls only while the model
+stands in front of the target (a hinge), never toward it.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import sparse
 
+from ..geometry import vertex_normals
 from ..register import rigid
 from ..register.surface import Surface, boundary_edge_mask
 
@@ -134,7 +138,8 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         coefficients: np.ndarray, *, iterations: int = 30, sigma_m: float | np.ndarray = 0.0005,
         prior: np.ndarray | None = None, max_distance: float = 0.01, l1_delta_m: float = 1e-4,
         reverse_weight: float = 0.25, vertex_weight: np.ndarray | None = None, tol: float = 1e-3,
-        move_groups: bool = False, outlier_scale: float | None = None, outlier_k: float = 3.0) -> SurfaceFit:
+        move_groups: bool = False, outlier_scale: float | None = None, outlier_k: float = 3.0,
+        outer_bound: np.ndarray | None = None) -> SurfaceFit:
     """Fit ``mean + c . basis`` (model frame), placed by ``transform``, to ``target``.
 
     mean: (n, 3) model-region vertices; basis: (K, n, 3); triangles: (F, 3) into the region;
@@ -144,8 +149,11 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     (data -> model pairs take their closest point's interpolated weight); move_groups: solve
     a rigid correction of every target group but the first, jointly; outlier_scale: the
     residual noise level (metres) of the Geman-McClure weights (None: L1 weights only, see the
-    module docstring). Stops when the mean
-    data -> model residual changes by less than ``tol`` (relative) or after ``iterations``.
+    module docstring); outer_bound: (n,) bool region vertices where the target is only an outer
+    bound of the surface (facial hair stands in front of the skin): a pair there counts only
+    while the model lies outside the target, along the model's outward normal. Stops when the
+    mean data -> model residual changes by less than ``tol`` (relative) or after ``iterations``
+    (with ``outer_bound``: after ``iterations``; that mean settles before the bounded region does).
     """
     B = np.asarray(basis, np.float64)
     Bf = np.ascontiguousarray(B.transpose(1, 2, 0)).reshape(-1, B.shape[0])   # (3n, K), row 3v + d
@@ -158,6 +166,7 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     T = np.asarray(transform, np.float64).copy()
     prior_w = np.broadcast_to(np.asarray(sigma_m, np.float64) ** 2, (k,))
     vw = None if vertex_weight is None else np.asarray(vertex_weight, np.float64)
+    ob = None if outer_bound is None else np.asarray(outer_bound, bool)
     G0, Gn0 = np.asarray(target.points, np.float64), np.asarray(target.normals, np.float64)
     ng = len(target.surfaces)
     grp = np.zeros(len(G0), np.int64) if target.group is None else np.asarray(target.group, np.int64)
@@ -216,6 +225,11 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
             sc = outlier_k * max(outlier_scale, 1.4826 * float(np.median(np.abs(r2))))
             w1 = w1 * geman_mcclure(r1, sc)
             w2 = w2 * geman_mcclure(r2, sc)
+        if ob is not None:              # one-sided there: a model point behind the target is free
+            behind1 = ((q1 - Y[keep]) * vertex_normals(Y, tris)[keep]).sum(axis=1) >= 0
+            w1 = np.where(ob[keep] & behind1, 0.0, w1)
+            behind2 = ((Gk - P) * c2.normal[keep2]).sum(axis=1) >= 0
+            w2 = np.where((np.einsum("mj,mj->m", bary, ob[tri].astype(np.float64)) > 0.5) & behind2, 0.0, w2)
         if vw is not None:
             w1 *= vw[keep]
             w2 *= np.einsum("mj,mj->m", bary, vw[tri])
@@ -230,7 +244,7 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         T = _twist(d[k:k + 6], o) @ T
         for g in range(1, free + 1):
             D[g] = _twist(d[k + 6 * g:k + 6 * g + 6], o) @ D[g]
-        if len(history) >= 3 and abs(history[-2] - history[-1]) < tol * history[-1]:
+        if ob is None and len(history) >= 3 and abs(history[-2] - history[-1]) < tol * history[-1]:
             break
     return SurfaceFit(c, T, it + 1, history, {"model_to_data": int(keep.sum()), "data_to_model": int(keep2.sum())},
                       D)
