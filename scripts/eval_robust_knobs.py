@@ -5,7 +5,10 @@ Builds the scenes of tests/test_optimize_robust.py (tests/test_optimize.make_sce
 depth refinement) and prints the mean face error in the front camera (mm) and its ratio to clean.
 
     nice -n 10 python scripts/eval_robust_knobs.py --out /tmp/knobs [--knobs clean,beard] \
-        [--set '{"refine": {"outlier_k": 2}}']
+        [--set '{"refine": {"outlier_k": 2}}'] [--seed 3 --beard-mm 5]
+
+``--seed`` / ``--beard-mm``: other heads (make_scene's seed; the test's is 0) and beard thickness
+(the test's 8 mm), scenes nobody tuned on.
 """
 
 from __future__ import annotations
@@ -38,19 +41,24 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=ROOT / "models" / "ict")
     ap.add_argument("--knobs", default=",".join(KNOBS))
     ap.add_argument("--set", default="{}", help="settings overrides as JSON (nested)")
+    ap.add_argument("--seed", type=int, default=0, help="scene seed (the head's identity and fit-init's error)")
+    ap.add_argument("--beard-mm", type=float, default=KNOBS["beard"]["beard_mm"])
     a = ap.parse_args()
+    knobs = {**KNOBS, "beard": {"beard_mm": a.beard_mm}}
     model = package.load(a.model)
     errors = {}
     for name in a.knobs.split(","):
-        scene = a.out / "scenes" / name
+        tag = name + (f"-seed{a.seed}" if a.seed else "")
+        tag += f"-{a.beard_mm:g}mm" if knobs[name] != KNOBS[name] else ""
+        scene = a.out / "scenes" / tag
         if not (scene / "truth.npz").exists():
             shutil.rmtree(scene, ignore_errors=True)
             scene.mkdir(parents=True)
-            c, poses = T.make_scene(model, scene, **KNOBS[name])
+            c, poses = T.make_scene(model, scene, seed=a.seed, **knobs[name])
             np.savez(scene / "truth.npz", c=c, **poses)
         z = np.load(scene / "truth.npz")
         poses = {g: z[g] for g in ("front", "left", "right")}
-        fit = a.out / "fits" / name
+        fit = a.out / "fits" / tag
         shutil.rmtree(fit, ignore_errors=True)
         doc = T._run(model, a.model, scene, fit, **json.loads(a.set))
         errors[name] = _error(model, doc, z["c"], poses)

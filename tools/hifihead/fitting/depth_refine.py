@@ -19,9 +19,11 @@ with this step:
 Facial hair stands in front of the skin, so the depth there is not the face's: besides the
 depth pixels of the (grown) hair mask, the model vertices under it in any view, and those
 within ``hair_margin_mm`` of them (``hair_vertices``), get no pairs at all: the chin's shape
-then comes from the rest of the face through the prior (and Adam's landmarks and silhouette).
-What hair still reaches past both margins is a Geman-McClure outlier at ``outlier_k`` times
-the depth's estimated noise (``surface_fit.fit``).
+then comes from the rest of the face through the prior. Within ``hair_bound_mm`` the depth is
+only an outer bound of the skin (hair the colour mask misses, e.g. over the lips it leaves out,
+stands in front of it): pairs there pull only a model point that stands in front of the depth
+(``surface_fit.fit(outer_bound=...)``). What hair still reaches past the margins is a
+Geman-McClure outlier at ``outlier_k`` times the depth's estimated noise.
 """
 
 from __future__ import annotations
@@ -115,7 +117,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     are their views.json entries, ``front`` the reference) on the views' depth, less the
     pixels of ``drop`` (per view None or an (H, W) bool mask on its depth grid: facial hair),
     with no pairs at the model vertices of ``exclude`` ((N,) bool over the model: under facial
-    hair, ``hair_vertices``). ``noise_mm``: the depth's estimated noise, the floor of the
+    hair, ``hair_vertices``) and one-sided ones at those of ``outer_bound`` ((N,) bool: near
+    it, the depth an outer bound of the skin). ``noise_mm``: the depth's estimated noise, the floor of the
     Geman-McClure scale (``s.outlier_k`` = 0 or None: L1 weights only). ``expressions``:
     (basis (E, N, 3), initial weights (E,)): one expression shared by the views is fitted
     jointly (prior sigma ``s.expression_sigma_mm``), so that a smile in the depth is not
