@@ -21,9 +21,11 @@ with this step:
 Facial hair stands in front of the skin, so the depth there is not the face's: besides the
 depth pixels of the (grown) hair mask, the model vertices under it in any view, and those
 within ``hair_margin_mm`` of them (``hair_vertices``), get no pairs at all: the chin's shape
-then comes from the rest of the face through the prior (and Adam's landmarks and silhouette).
-What hair still reaches past both margins is a Geman-McClure outlier at ``outlier_k`` times
-the depth's estimated noise (``surface_fit.fit``).
+then comes from the rest of the face through the prior. Within ``hair_bound_mm`` the depth is
+only an outer bound of the skin (hair the colour mask misses, e.g. over the lips it leaves out,
+stands in front of it): pairs there pull only a model point that stands in front of the depth
+(``surface_fit.fit(outer_bound=...)``). What hair still reaches past the margins is a
+Geman-McClure outlier at ``outlier_k`` times the depth's estimated noise.
 """
 
 from __future__ import annotations
@@ -117,13 +119,14 @@ def fused_target(V: np.ndarray, F: np.ndarray, counts: list[dict], order: list[i
 def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
            identity: np.ndarray, s: Refine, drop: list[np.ndarray | None] | None = None,
            exclude: np.ndarray | None = None, noise_mm: float | None = None,
-           expressions: tuple[np.ndarray, np.ndarray] | None = None,
+           outer_bound: np.ndarray | None = None, expressions: tuple[np.ndarray, np.ndarray] | None = None,
            steps_mm: list[float] | None = None) -> RefineResult:
     """Refine ``identity`` (K,) and the views' ``poses`` (B, 4, 4 model -> camera; ``views``
     are their views.json entries, ``front`` the reference) on the views' depth, less the
     pixels of ``drop`` (per view None or an (H, W) bool mask on its depth grid: facial hair),
     with no pairs at the model vertices of ``exclude`` ((N,) bool over the model: under facial
-    hair, ``hair_vertices``). ``noise_mm``: the depth's estimated noise, the floor of the
+    hair, ``hair_vertices``) and one-sided ones at those of ``outer_bound`` ((N,) bool: near
+    it, the depth an outer bound of the skin). ``noise_mm``: the depth's estimated noise, the floor of the
     Geman-McClure scale (``s.outlier_k`` = 0 or None: L1 weights only). ``expressions``:
     (basis (E, N, 3), initial weights (E,)): one expression shared by the views is fitted
     jointly (prior sigma ``s.expression_sigma_mm``), so that a smile in the depth is not
@@ -158,7 +161,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
         res = SF.fit(mu, basis, rtris, target, P[front], c0, iterations=s.iterations, sigma_m=sigma,
                      max_distance=s.max_distance_mm * 1e-3, l1_delta_m=s.l1_delta_mm * 1e-3,
                      reverse_weight=s.reverse_weight, vertex_weight=vw, tol=s.tolerance, move_groups=s.views_move,
-                     outlier_scale=noise_mm * 1e-3 if robust else None, outlier_k=s.outlier_k)
+                     outlier_scale=noise_mm * 1e-3 if robust else None, outlier_k=s.outlier_k,
+                     outer_bound=None if outer_bound is None else outer_bound[region])
         # view b's depth now sits at D_b to_front_b in the front frame: model -> view b follows
         Dv = res.corrections[np.argsort(order)]                       # per view, in the views' order
         new = np.stack([np.linalg.inv(Dv[b] @ tf) @ res.transform for b, tf in enumerate(to_front)])
@@ -198,7 +202,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
             "pairs": res.pairs, "depth_samples": int(samples), "fused_depth": counts, "view_corrections": view_moves,
             "correction_deg": rigid.rotation_angle_deg(correction), "correction_mm": moved_mm(correction),
             "identity_change": float(np.linalg.norm(res.coefficients[:k] - identity)),
-            "hair_vertices_excluded": int(exclude[region].sum()) if exclude is not None else 0}
+            "hair_vertices_excluded": int(exclude[region].sum()) if exclude is not None else 0,
+            "hair_vertices_bounded": int(outer_bound[region].sum()) if outer_bound is not None else 0}
     if terraces is not None:
         info["terrace_blur"] = {"views": [None if t is None else t.to_dict() for t in terraces],
                                 "iterations": iterations}
