@@ -178,6 +178,25 @@ def test_low_band_match_keeps_detail_and_holes():
     assert e_out < 0.1 * e_in and e_out < 0.006, (e_in, e_out)
 
 
+def test_blend_global_mixes_the_named_region_only():
+    from types import SimpleNamespace
+
+    from hifihead.texture import regional
+
+    n = 64
+    labels = np.full((n, n), 1, np.uint8)
+    labels[20:44, 16:48] = 0                              # region "lips" in the middle
+    bases = SimpleNamespace(labels_hi=labels, regions=["lips", "cheeks"], hi=n)
+    a = np.full((n, n, 3), 0.2, np.float32)
+    g = np.full((n, n, 3), 0.6, np.float32)
+    out = regional.blend_global(bases, a, g, {"lips": 0.75}, sigma=1 / n)
+    assert np.allclose(out[32, 32], 0.25 * 0.2 + 0.75 * 0.6, atol=1e-4)   # inside: the share
+    assert np.allclose(out[2, 2], 0.2) and np.allclose(out[60, 60], 0.2)   # far outside: untouched
+    row = out[32, :, 0]
+    assert np.all(np.diff(row[:32]) >= -1e-6) and 0.2 < row[16] < 0.5      # a ramp at the border, no step
+    assert np.array_equal(regional.blend_global(bases, a, g, {"lips": 0.0}), a)
+
+
 def test_bad_input_writes_nothing(scene, package, ict_model_dir, tmp_path, run_cli):  # noqa: F811
     root, _ = scene
     out = tmp_path / "rf"

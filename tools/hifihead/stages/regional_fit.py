@@ -48,8 +48,12 @@ import click
 @click.option("--feather", type=float, default=None,
               help="Width (Gaussian sigma, fraction of the UV tile) of the ramps that replace colour steps at region borders; "
                    "0 = off.  [default: the library's]")
+@click.option("--global-lips", type=float, default=None,
+              help="Share (0-1) of optimize's global albedo blended into the lips, where the de-lit unwrap is "
+                   "poorest; 0 = the regional fit alone.  [default: the library's]")
 def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
-                 w_tv: float, ridge: float, seam_sigma: float, low_sigma: float | None, feather: float | None) -> None:
+                 w_tv: float, ridge: float, seam_sigma: float, low_sigma: float | None, feather: float | None,
+                 global_lips: float | None) -> None:
     """Fit the regional texture bases to the de-lit VIEWS (select-frames) using OPTIMIZE's
     shape, poses and lighting; write the hi-resolution albedo and normal maps into OUT.
 
@@ -67,6 +71,7 @@ def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_
 
     doc = pipeline.run(views, optimize, out, bases_dir, model_dir, hi=hi, w_tv=w_tv, ridge=ridge, seam_sigma=seam_sigma,
                        low_sigma=delight.LOW_SIGMA if low_sigma is None else low_sigma,
-                       feather=regional.FEATHER_SIGMA if feather is None else feather)
+                       feather=regional.FEATHER_SIGMA if feather is None else feather,
+                       global_lips=regional.GLOBAL_SHARE["lips"] if global_lips is None else global_lips)
     click.echo(f"wrote {out}: {doc['resolution']['hi']} px albedo + normal, coverage {doc['coverage']:.2f}, "
                f"{doc['timings']['total_s']:.2f} s")

@@ -64,12 +64,14 @@ def single_threaded():
 def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path,
         hi: int | None = None, w_tv: float = regional.W_TV, ridge: float = regional.RIDGE,
         min_cos: float = delight.MIN_COS, shadow: float = delight.SHADOW, seam_sigma: float = 0.0,
-        low_sigma: float = delight.LOW_SIGMA, feather: float = regional.FEATHER_SIGMA) -> dict:
+        low_sigma: float = delight.LOW_SIGMA, feather: float = regional.FEATHER_SIGMA,
+        global_lips: float = regional.GLOBAL_SHARE["lips"]) -> dict:
     """Run regional-fit; writes OUT atomically and returns the regional-fit.json document.
-    seam_sigma > 0 adds ``regional.residual_correction`` with that sigma (lo texels)."""
+    seam_sigma > 0 adds ``regional.residual_correction`` with that sigma (lo texels);
+    global_lips is the lips' share of optimize's global albedo (``regional.blend_global``)."""
     with single_threaded():
         return _run(views_dir, optimize_dir, out, bases_dir, model_dir, hi, w_tv, ridge, min_cos, shadow, seam_sigma,
-                    low_sigma, feather)
+                    low_sigma, feather, global_lips)
 
 
 def global_albedo(optimize_dir: Path, opt: dict, resolution: int) -> np.ndarray:
@@ -88,7 +90,7 @@ def global_albedo(optimize_dir: Path, opt: dict, resolution: int) -> np.ndarray:
 
 def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
          w_tv: float, ridge: float, min_cos: float, shadow: float, seam_sigma: float, low_sigma: float,
-         feather: float) -> dict:
+         feather: float, global_lips: float) -> dict:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     opt = artefacts.read_json(optimize_dir / "optimize.json", OPTIMIZE_FORMAT)
@@ -120,6 +122,9 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     albedo, normal = regional.synthesize(bases, coeffs, feather=feather)
     if seam_sigma > 0:
         albedo = albedo + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight, sigma=seam_sigma)
+    if global_lips > 0:
+        albedo = regional.blend_global(bases, albedo, global_albedo(optimize_dir, opt, bases.hi), {"lips": global_lips},
+                                       sigma=feather)
     timings["synthesize_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -150,7 +155,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
                                if len(bases.index_lo[k]) else 0.0}
                         for k, (name, c) in enumerate(coeffs.items())},
             "settings": {"w_tv": w_tv, "ridge": ridge, "min_cos": min_cos, "shadow": shadow, "seam_sigma": seam_sigma,
-                         "low_sigma": low_sigma, "feather": feather},
+                         "low_sigma": low_sigma, "feather": feather, "global_lips": global_lips},
             "coverage": float(tex.covered[inside].mean()),
             "views": tex.views,
             "timings": timings,

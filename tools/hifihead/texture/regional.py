@@ -31,6 +31,12 @@ RIDGE = 0.1
 FEATHER_SIGMA = 0.004      # the width (Gaussian sigma, fraction of the UV tile: 1 texel at 256, ~1.1 mm) of the
                            # ramps feather_borders makes of the steps at region borders
 SHARP_REGIONS = ("brows",)  # regions whose borders are not feathered
+# The lips' share of optimize's global albedo (blend_global). The de-lit unwrap is poorest in the
+# lips (lip edges and the shadow under the lower lip, where optimize's mesh and SH miss the
+# shading) and the lips' modes copy its errors; the global PCA albedo is smooth there but unbiased.
+# Averaging the two estimates beats either: on the tuning heads (seed 4000, 4 heads) lips PSNR
+# 36.84 (regional) / 37.49 (global) / 37.44 (share 0.75) dB (docs/texture.md).
+GLOBAL_SHARE = {"lips": 0.75}
 CORRECTION_SIGMA = 2.0      # lo texels (8 hi texels); on the demo the cheek/beard step fell from 3x the target's to 1.3x
 
 
@@ -214,6 +220,22 @@ def feather_borders(bases, coeffs: dict[str, np.ndarray], sigma: float = FEATHER
     corr = (blurred - L) * band[..., None]
     soft_hi = (bases.labels_hi != OUTSIDE) & ~np.isin(bases.labels_hi, sharp_k)
     return cv2.resize(corr, (bases.hi, bases.hi), interpolation=cv2.INTER_LINEAR) * soft_hi[..., None]
+
+
+def blend_global(bases, albedo: np.ndarray, global_albedo: np.ndarray, share: dict[str, float],
+                 sigma: float = FEATHER_SIGMA) -> np.ndarray:
+    """(hi, hi, 3) float32: the regional albedo with ``share[region]`` of optimize's global albedo
+    (hi, hi, 3) in each region named, (1 - m) A + m G with m the regions' shares Gaussian-feathered
+    across their borders (``sigma`` a fraction of the tile, as ``feather_borders``)."""
+    import cv2
+
+    m = np.zeros(bases.labels_hi.shape, np.float32)
+    for name, v in share.items():
+        m[bases.labels_hi == bases.regions.index(name)] = v
+    if sigma > 0:
+        m = cv2.GaussianBlur(m, (0, 0), sigma * bases.hi)
+    m = m[..., None]
+    return ((1 - m) * np.asarray(albedo, np.float32) + m * np.asarray(global_albedo, np.float32)).astype(np.float32)
 
 
 def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | None = None,
