@@ -2,7 +2,7 @@
 """Sweep regional-fit's settings on heads an eval_texture.py run has fitted (tuning heads only).
 
     .venv/bin/python scripts/tune_regional_fit.py --eval results/tune4000 [--work results/tune4000/work]
-        [--low-sigma 0 0.02 0.04] [--ridge 0.1] [--seam-sigma 0 2 4] [--mode view blend]
+        [--low-sigma 0 0.02 0.04] [--ridge 0.1] [--seam-sigma 0 2 4] [--mode view blend] [--global-lips 0 0.75]
 
 Per head (OUT/<head>/optimize, WORK/<head>/views, WORK/population/subjects/NNNN) the de-lit
 unwrap is made once per low-band setting (``--mode view``: each view's map takes its low band
@@ -57,8 +57,8 @@ def head_settings(o: Path, w: Path, subject: Path, bases, model, a) -> dict:
     truth = up(artefacts.read_exr(subject / "albedo.exr"), size)
     plain = delight.delit_unwrap(w / "views", views, opt, model, V, bases.lo)
     mask = (cv2.resize(plain.weight, (size, size), interpolation=cv2.INTER_NEAREST) > 0) & (bases.labels_hi != regions.OUTSIDE)
-    out = {"global": psnrs(up(artefacts.read_exr(o / "optimize" / "albedo.exr"), size), truth, mask,
-                                    bases.labels_hi)}
+    glob = up(artefacts.read_exr(o / "optimize" / "albedo.exr"), size)
+    out = {"global": psnrs(glob, truth, mask, bases.labels_hi)}
     for mode, ls in itertools.product(a.mode, a.low_sigma):
         if ls == 0 and mode != a.mode[0]:
             continue
@@ -77,15 +77,16 @@ def head_settings(o: Path, w: Path, subject: Path, bases, model, a) -> dict:
             coeffs = regional.fit_coefficients(bases, target, weight, ridge=ridge,
                                                region_ridge={r: ridge * a.region_ridge for r in a.prior_regions})
             raw, _ = regional.synthesize(bases, coeffs, feather=0.0)
-            for seam in a.seam_sigma:
+            for seam, g in itertools.product(a.seam_sigma, a.global_lips):
                 pred = raw if seam == 0 else raw + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight,
                                                                                  sigma=seam)
-                out[(mode if ls else "-", ls, ridge, lam, seam, 0)] = psnrs(pred, truth, mask, bases.labels_hi)
+                mix = (lambda x: x) if g == 0 else (lambda x: regional.blend_global(bases, x, glob, {"lips": g}))
+                out[(mode if ls else "-", ls, ridge, lam, seam, 0, g)] = psnrs(mix(pred), truth, mask, bases.labels_hi)
                 for f in a.feather:
                     fp = pred + regional.feather_borders(bases, coeffs, sigma=f)
-                    out[(mode if ls else "-", ls, ridge, lam, seam, f)] = psnrs(fp, truth, mask, bases.labels_hi)
+                    out[(mode if ls else "-", ls, ridge, lam, seam, f, g)] = psnrs(mix(fp), truth, mask, bases.labels_hi)
         if a.delit:
-            out[(mode if ls else "-", ls, "delit", 0, 0, 0)] = psnrs(up(tex.albedo, size), truth, mask,
+            out[(mode if ls else "-", ls, "delit", 0, 0, 0, 0)] = psnrs(up(tex.albedo, size), truth, mask,
                                                                         bases.labels_hi)
     return out
 
@@ -105,6 +106,8 @@ def main() -> int:
     ap.add_argument("--prior-regions", nargs="+", default=["lips"], choices=list(regions.NAMES))
     ap.add_argument("--seam-sigma", type=float, nargs="+", default=[0.0])
     ap.add_argument("--feather", type=float, nargs="*", default=[], help="also with feather_borders of these sigmas (fractions of the tile)")
+    ap.add_argument("--global-lips", type=float, nargs="+", default=[0.0],
+                    help="shares of optimize's global albedo blended into the lips (regional.blend_global)")
     ap.add_argument("--delit", action="store_true", help="also score the de-lit maps themselves")
     a = ap.parse_args()
     work = a.work or a.eval / "work"
@@ -120,10 +123,10 @@ def main() -> int:
     names = ["face", *regions.NAMES]
     mean = {k: {r: float(np.mean([per[h][k][r]["psnr_db"] for h in heads])) for r in names} for k in per[heads[0]]}
     print(f"\n{len(heads)} heads ({', '.join(heads)}); PSNR dB, mean over heads; margin = worst region minus global's")
-    print("| mode | low sigma | ridge | prior | seam sigma | feather | " + " | ".join(names) + " | margin |")
-    print("|---|---|---|---|---|---|" + "---|" * (len(names) + 1))
+    print("| mode | low sigma | ridge | prior | seam sigma | feather | global lips | " + " | ".join(names) + " | margin |")
+    print("|---|---|---|---|---|---|---|" + "---|" * (len(names) + 1))
     for k, m in mean.items():
-        key = ("global", "-", "-", "-", "-", "-") if k == "global" else k
+        key = ("global", "-", "-", "-", "-", "-", "-") if k == "global" else k
         margin = min(m[r] - mean["global"][r] for r in names)
         print("| " + " | ".join(map(str, key)) + " | " + " | ".join(f"{m[r]:.2f}" for r in names) + f" | {margin:+.2f} |")
     return 0

@@ -189,11 +189,13 @@ def test_blend_global_mixes_the_named_region_only():
     bases = SimpleNamespace(labels_hi=labels, regions=["lips", "cheeks"], hi=n)
     a = np.full((n, n, 3), 0.2, np.float32)
     g = np.full((n, n, 3), 0.6, np.float32)
+    hard = regional.blend_global(bases, a, g, {"lips": 0.75})
+    assert np.allclose(hard[labels == 0], 0.25 * 0.2 + 0.75 * 0.6) and np.array_equal(hard[labels == 1], a[labels == 1])
     out = regional.blend_global(bases, a, g, {"lips": 0.75}, sigma=1 / n)
     assert np.allclose(out[32, 32], 0.25 * 0.2 + 0.75 * 0.6, atol=1e-4)   # inside: the share
     assert np.allclose(out[2, 2], 0.2) and np.allclose(out[60, 60], 0.2)   # far outside: untouched
     row = out[32, :, 0]
-    assert np.all(np.diff(row[:32]) >= -1e-6) and 0.2 < row[16] < 0.5      # a ramp at the border, no step
+    assert np.all(np.diff(row[:32]) >= -1e-6) and 0.2 < row[16] < 0.5      # feathered: a ramp at the border
     assert np.array_equal(regional.blend_global(bases, a, g, {"lips": 0.0}), a)
 
 

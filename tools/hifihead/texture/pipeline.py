@@ -123,8 +123,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     if seam_sigma > 0:
         albedo = albedo + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight, sigma=seam_sigma)
     if global_lips > 0:
-        albedo = regional.blend_global(bases, albedo, global_albedo(optimize_dir, opt, bases.hi), {"lips": global_lips},
-                                       sigma=feather)
+        albedo = regional.blend_global(bases, albedo, global_albedo(optimize_dir, opt, bases.hi), {"lips": global_lips})
     timings["synthesize_s"] = time.perf_counter() - t
 
     t = time.perf_counter()

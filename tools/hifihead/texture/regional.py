@@ -35,7 +35,7 @@ SHARP_REGIONS = ("brows",)  # regions whose borders are not feathered
 # lips (lip edges and the shadow under the lower lip, where optimize's mesh and SH miss the
 # shading) and the lips' modes copy its errors; the global PCA albedo is smooth there but unbiased.
 # Averaging the two estimates beats either: on the tuning heads (seed 4000, 4 heads) lips PSNR
-# 36.84 (regional) / 37.49 (global) / 37.44 (share 0.75) dB (docs/texture.md).
+# 36.84 (regional) / 37.49 (global) / 37.59 (share 0.75) dB (docs/texture.md).
 GLOBAL_SHARE = {"lips": 0.75}
 CORRECTION_SIGMA = 2.0      # lo texels (8 hi texels); on the demo the cheek/beard step fell from 3x the target's to 1.3x
 
@@ -223,10 +223,12 @@ def feather_borders(bases, coeffs: dict[str, np.ndarray], sigma: float = FEATHER
 
 
 def blend_global(bases, albedo: np.ndarray, global_albedo: np.ndarray, share: dict[str, float],
-                 sigma: float = FEATHER_SIGMA) -> np.ndarray:
+                 sigma: float = 0.0) -> np.ndarray:
     """(hi, hi, 3) float32: the regional albedo with ``share[region]`` of optimize's global albedo
-    (hi, hi, 3) in each region named, (1 - m) A + m G with m the regions' shares Gaussian-feathered
-    across their borders (``sigma`` a fraction of the tile, as ``feather_borders``)."""
+    (hi, hi, 3) in each region named, (1 - m) A + m G with m the regions' shares, optionally
+    Gaussian-feathered across their borders (``sigma`` a fraction of the tile). Unfeathered by
+    default: a ramp into the lips keeps the regional fit's lip-edge error in the border texels
+    (tuning heads, share 0.75: lips 37.44 dB with sigma 0.004, 37.59 with 0)."""
     import cv2
 
     m = np.zeros(bases.labels_hi.shape, np.float32)
