@@ -45,6 +45,20 @@ def test_depth_noise_and_quantisation_are_estimated_from_the_depth():
     assert Q.depth_weight(dq(float("nan")), 0.35) == 1.0
 
 
+def test_a_face_shapes_own_coherence_is_no_terrace():
+    """Broad camera-facing parts put many pixels at a few depths, so a low-noise (e.g. temporally
+    fused) surface coheres at some q on its own; only the excess over its smoothed self counts."""
+    n = 200
+    v, u = np.mgrid[0:n, 0:n] / n
+    rng = np.random.default_rng(3)
+    for a in (0.02, 0.04):
+        z = 0.45 + a * np.maximum((u - 0.5) ** 2 + (v - 0.5) ** 2 - 0.04, 0) + rng.normal(0, 1e-4, (n, n))
+        zmm, ok = z * 1e3, np.ones((n, n), bool)
+        assert Q.terrace_step(zmm.ravel()) > 0                       # the values alone: a false step
+        assert Q.terrace_step(zmm.ravel(), Q.smoothed(zmm, ok).ravel()) == 0.0
+        assert Q.depth_quality(z, ok, focal_px=420.0).step_mm == 0.0
+
+
 def test_smoothed_terraces_are_found_and_their_pixels_count_as_fewer_samples():
     z, m = _slanted_face_depth(200)
     z = 0.45 + 4 * (z - 0.45)                                      # ~ face-like depth range (60 mm)

@@ -14,7 +14,8 @@ Depth quality (``depth_quality``), per view, from the depth itself:
   no such histogram and reports 0).
   Filtered (smoothed) terraces keep no zero steps but their depth values still bunch at
   multiples of the step: the phase coherence |mean exp(2 pi i z / q)| of the face's depth
-  values peaks there (``terrace_step``; a smooth surface's values give no peak).
+  values peaks there (``terrace_step``), beyond that of the depth smoothed over several
+  terraces (the face's own shape coheres a little, at no particular step).
 - sigma = sqrt(noise^2 + step^2 / 12): the per-sample standard deviation (reported; the
   refinement's prior grows with it). ``depth_weight`` turns noise, step and correlation into
   the view's MAP weight (Fisher information relative to the reference noise).
@@ -116,18 +117,37 @@ def quantisation_step(depth_mm: np.ndarray, valid: np.ndarray, max_step_mm: floa
     return float(np.median(low)), f0
 
 
-def terrace_step(values_mm: np.ndarray, lo_mm: float = 0.3, hi_mm: float = 2.0, sigmas: float = 5.0) -> float:
+def terrace_step(values_mm: np.ndarray, smooth_mm: np.ndarray | None = None, lo_mm: float = 0.3, hi_mm: float = 2.0,
+                 sigmas: float = 5.0) -> float:
     """Quantisation step (mm) of depth values (M,) whose terraces were smoothed: on a 0.02 mm
     grid of q in [lo, hi], the largest q (q / k coheres too) whose phase coherence
     |mean exp(2 pi i z / q)| exceeds ``sigmas`` / sqrt(M) (random phases give ~ 0.9 / sqrt(M));
-    0 when none does."""
+    0 when none does. A face's own shape coheres a little too (its broad, camera-facing parts
+    put many pixels at a few depths: up to 0.035 at q ~ 1.8 mm on exact simulated depth, above
+    5 / sqrt(M) once the noise is low, as after temporal fusion); ``smooth_mm`` (M,), the same
+    pixels' values of the depth smoothed well beyond a terrace's width, keep that part and lose
+    the terraces', so only the excess over their coherence counts (terraces: 0.10 excess, a
+    face's shape <= 0.015)."""
     z = np.asarray(values_mm, np.float64)
     if len(z) < 500:
         return 0.0
     q = np.arange(lo_mm, hi_mm + 1e-9, 0.02)
-    R = np.abs(np.exp(2j * np.pi * (z[None] - z.mean()) / q[:, None]).mean(axis=1))
+
+    def coherence(x: np.ndarray) -> np.ndarray:
+        return np.abs(np.exp(2j * np.pi * (x[None] - x.mean()) / q[:, None]).mean(axis=1))
+
+    R = coherence(z)
+    if smooth_mm is not None:
+        R = R - coherence(np.asarray(smooth_mm, np.float64))
     peak = R > sigmas / np.sqrt(len(z))
     return float(q[np.flatnonzero(peak)[-1]]) if peak.any() else 0.0
+
+
+def smoothed(depth_mm: np.ndarray, valid: np.ndarray, sigma_px: float = 4.0) -> np.ndarray:
+    """Gaussian-smoothed depth (H, W) over the valid pixels (normalised by their weight)."""
+    w = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), sigma_px)
+    z = cv2.GaussianBlur(np.where(valid, depth_mm, 0).astype(np.float32), (0, 0), sigma_px)
+    return z.astype(np.float64) / np.maximum(w, 1e-6)
 
 
 def correlation_area(field: np.ndarray, mask: np.ndarray, radius: int = 1) -> float:
@@ -166,7 +186,7 @@ def depth_quality(depth_m: np.ndarray, mask: np.ndarray, focal_px: float | None 
     noise = float(1.4826 * np.median(np.abs(r - np.median(r))))
     step, f0 = quantisation_step(zmm, valid & mask)
     if step == 0.0:
-        step = terrace_step(zmm[use])
+        step = terrace_step(zmm[use], smoothed(zmm, valid)[use])
     terrace = 0.0
     if step > 0:
         gy, gx = np.gradient(np.where(valid, zmm, np.nan))
