@@ -199,6 +199,15 @@ select_frames:
     icp: true                      # refine relative poses by ICP on the face's depth
     icp_max_distance_m: 0.004
     seed: 0
+  fusion:                          # video: each view's depth fused with its neighbours in time
+    frames: 2                      # on either side; 0 = off
+    gate_m: 0.0015                 # samples this far from the pixel's median drop out
+    icp_max_distance_m: 0.004      # registration of a neighbour onto the view (ICP on the face)
+    min_fitness: 0.5               # ... used when this share of face points fits
+    max_rmse_m: 0.0015             # ... this closely
+    max_motion_deg: 10.0           # ... and the head turned at most this much
+    max_motion_m: 0.03             # ... and the face's centre moved at most this far
+    max_spread_m: 0.01             # no interpolation across depth edges larger than this
   detector: mediapipe
   tracking: true                   # video: MediaPipe tracks between frames
   workers: 2                       # landmark detection processes

@@ -112,6 +112,38 @@ def test_video_relative_poses_match_ground_truth(video, video_views):
         assert v["rigidity"]["inlier_fraction"] >= 0.6
 
 
+def test_video_views_depth_is_fused_with_neighbouring_frames(video, video_views):
+    """Each view's depth is fused with its neighbours in time and is closer to the exact depth
+    of the head than its own frame's."""
+    from hifihead.capture.camera import Intrinsics
+    from hifihead.frames.depth import preprocess, register_to_color
+    from hifihead.render.raycast import raycast
+    cap_dir, truth, tmp = video
+    out, views, _ = video_views
+    cap = Capture(cap_dir)
+    mesh = artefacts.read_ply(tmp / "truth" / truth["mesh"])
+    T = _upright_truth(truth)
+    ratios = []
+    for v in views["views"]:
+        fus = v["depth_fusion"]
+        assert fus["frames_used"] >= 3 and fus["samples_per_pixel"] > 2, (v["group"], fus)
+        K = Intrinsics.from_json(v["depth_intrinsics"])
+        P = T[v["frame"]]
+        exact = raycast((mesh["vertices"] @ P[:3, :3].T + P[:3, 3]).astype(np.float32), mesh["faces"], K).depth
+        exact = exact.reshape(K.height, K.width)
+        i = v["frame"]
+        own, _ = register_to_color(cap.depth(i), cap.depth_intrinsics(i), cap.color_intrinsics(i), cap.rotation_to_upright)
+        own = preprocess(own, Settings().depth)
+        fused = artefacts.read_exr(out / v["depth"])
+        both = (fused > 0) & (own > 0) & np.isfinite(exact)
+        e_own, e_fused = (np.abs(d - exact)[both] for d in (own, fused))
+        near = e_own < 0.005                                      # the face, not its silhouette
+        ratios.append(np.median(e_fused[near]) / np.median(e_own[near]))
+    # achieved: 0.47-0.50 of the own frame's median error, 0.74 on the left view (a 90-frame
+    # capture turns three times as fast between frames as a 240-frame one)
+    assert max(ratios) < 0.9 and np.mean(ratios) < 0.7, ratios
+
+
 def test_video_views_are_upright_and_consistent(video, video_views):
     """Landscape storage: the output is upright (portrait) with upright intrinsics, and the
     lifted 3D landmarks project back onto the 2D ones."""
@@ -164,6 +196,7 @@ def test_four_stills(video, ict_model_dir, run_cli):
         assert rot < 1.2              # achieved: <= 0.46 deg, <= 0.44 mm at the face
         assert at_face < 0.0012
     assert front["relative_pose_method"] == "identity"
+    assert all(v["depth_fusion"] is None for v in views["views"])   # stills: one frame each
 
 
 def test_single_front_still_reports_missing_groups(video, ict_model_dir, run_cli):
@@ -256,7 +289,7 @@ def test_settings_round_trip_and_config_defaults():
     assert Settings.from_mapping(Settings().to_json()) == Settings()
     schema = json.loads((repo / "data_schema" / "config.schema.json").read_text())
     props = schema["properties"]["select_frames"]["properties"]
-    for section in ("screening", "depth", "selection"):
+    for section in ("screening", "depth", "selection", "fusion"):
         defaults = {k: p["default"] for k, p in props[section]["properties"].items()}
         code = dataclasses.asdict(getattr(Settings(), section))
         assert {k: list(v) if isinstance(v, tuple) else v for k, v in code.items()} == defaults, section

@@ -21,6 +21,7 @@ from ..synth.trajectory import angles_from_rotation
 from . import landmarks as L
 from . import report
 from .depth import lift, preprocess, register_to_color
+from .fusion import fuse_view
 from .screening import FrameInfo, rough_poses, screen
 from ..geometry import vertex_normals
 from .selection import View, refine, rigidity, sharpness
@@ -154,10 +155,12 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
     d2c = registration.get("depth_to_color")
     d2c = None if d2c is None else np.asarray(d2c).reshape(4, 4)
 
+    def frame_depth(i: int):
+        d, dK = register_to_color(cap.depth(i), cap.depth_intrinsics(i), cap.color_intrinsics(i), rot, d2c)
+        return preprocess(d, settings.depth), dK
+
     def clean_depth(f: FrameInfo):
-        d, dK = register_to_color(cap.depth(f.index), cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index),
-                                  rot, d2c)
-        return f, preprocess(d, settings.depth), dK
+        return f, *frame_depth(f.index)
 
     kept = [f for f in frames if f.kept]
     # threads: the EXR decode and OpenCV's filters release the GIL (each frame on its own,
@@ -169,8 +172,10 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
 
     # 4. selection
     t = time.perf_counter()
-    chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces)
-    timings["selection"] = time.perf_counter() - t
+    fuse = _Fuser(views, scheme, settings, len(cap) if video else 0, lambda i: frame_depth(i)[0])
+    chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces, fuse)
+    timings["selection"] = time.perf_counter() - t - fuse.seconds
+    timings["fusion"] = fuse.seconds
 
     # 5. output
     t = time.perf_counter()
@@ -180,8 +185,33 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
     return Outcome(out, views_json, report_json)
 
 
+class _Fuser:
+    """Temporal depth fusion of a chosen view (``fusion.fuse_view``) with its landmarks lifted
+    again from the fused depth; a no-op for stills or with ``fusion.frames`` 0. Neighbours'
+    depth comes from the kept frames' (never a fused one) or is loaded."""
+
+    def __init__(self, views: dict[int, View], scheme: L.Scheme, settings: Settings, n_frames: int, load):
+        self.views, self.scheme, self.s, self.n_frames, self.load = views, scheme, settings.fusion, n_frames, load
+        self.original: dict[int, np.ndarray] = {}
+        self.seconds = 0.0
+
+    def depth(self, i: int) -> np.ndarray:
+        if i in self.original:
+            return self.original[i]
+        return self.views[i].depth if i in self.views else self.load(i)
+
+    def __call__(self, v: View) -> None:
+        if self.n_frames == 0 or self.s.frames <= 0 or v.fusion is not None:
+            return
+        t = time.perf_counter()
+        self.original[v.frame.index] = v.depth
+        v.fusion = fuse_view(v, self.scheme, self.n_frames, self.depth, self.s)
+        v.points3d = lift(v.frame.landmarks.points, v.depth, v.depth_K, v.color_K)
+        self.seconds += time.perf_counter() - t
+
+
 def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, model, settings: Settings,
-            video: bool, cap: Capture, n_faces: int) -> tuple[dict[str, View], dict[str, dict]]:
+            video: bool, cap: Capture, n_faces: int, fuse=lambda v: None) -> tuple[dict[str, View], dict[str, dict]]:
     s = settings.selection
     normals = vertex_normals(model.mean, model.triangles)[np.maximum(scheme.vertex, 0)]
     groups: dict[str, dict] = {}
@@ -222,6 +252,7 @@ def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, m
                       s.sharpness_tolerance)
     chosen["front"] = front
     front.frame.extra["selected"] = True
+    fuse(front)      # before the other groups' rigidity and ICP against it
     for g in settings.groups:
         if g.name == "front":
             continue
@@ -263,6 +294,7 @@ def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, m
                                          "no candidate passed screening, blur and rigidity checks")
             continue
         best.frame.extra["selected"] = True
+        fuse(best)
         if s.icp:
             best.icp["report"] = refine(front, best, scheme, s)
         chosen[g.name] = best

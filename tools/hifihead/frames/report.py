@@ -120,7 +120,7 @@ def write(out: Path, cap: Capture, model_dir: Path, model, scheme: L.Scheme, set
                                "points3d": _pts(L.to_multipie68(scheme, p3), 6)},
                 "rough_pose": f.pose.to_json(),
                 "front_to_view": np.round(rel, 7).reshape(-1).tolist(), "relative_pose_method": method,
-                "blur_score": round(f.sharpness, 3), "rigidity": rig,
+                "blur_score": round(f.sharpness, 3), "rigidity": rig, "depth_fusion": v.fusion,
             })
         views_json = {
             "capture": os.path.relpath(cap.root.resolve(), out.resolve().parent),

@@ -105,7 +105,7 @@ def icp_refine(src_points: np.ndarray, dst_points: np.ndarray, dst_normals: np.n
         p, q, n = p[ok], dst[j[ok]], nrm[j[ok]]
         r = ((p - q) * n).sum(axis=1)
         A = np.concatenate([np.cross(p, n), n], axis=1)                 # d r / d (omega, t)
-        x = np.linalg.lstsq(A, -r, rcond=None)[0]
+        x = _solve_normal(A, -r)
         w, dt = x[:3], x[3:]
         th = np.linalg.norm(w)
         K = np.array([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]])
@@ -122,6 +122,15 @@ def icp_refine(src_points: np.ndarray, dst_points: np.ndarray, dst_normals: np.n
         return T, 0.0, float("inf")
     r = ((p[ok] - dst[j[ok]]) * nrm[j[ok]]).sum(axis=1)
     return T, float(ok.mean()), float(np.sqrt(np.mean(r ** 2)))
+
+
+def _solve_normal(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Least-squares x of A x ~ b (A (N, 6)) by the normal equations (a 6x6 solve: several times
+    faster than an SVD of A); by the SVD when they are singular (a degenerate surface)."""
+    try:
+        return np.linalg.solve(A.T @ A, A.T @ b)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:

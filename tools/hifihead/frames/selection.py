@@ -75,6 +75,7 @@ class View:
     fit: rigid.RigidFit | None = None
     used: np.ndarray | None = None
     icp: dict = field(default_factory=dict)
+    fusion: dict | None = None        # temporal depth fusion's report (fusion.fuse_view), None: not fused
 
 
 def visible(scheme: Scheme, normals: np.ndarray, frame: FrameInfo, min_cos: float) -> np.ndarray:

@@ -74,6 +74,20 @@ class Depth:
 
 
 @dataclass(frozen=True)
+class Fusion:
+    """Temporal depth fusion of each selected view with its neighbours in time (video only;
+    ``fusion.py``)."""
+    frames: int = 2                       # neighbours on either side; 0 = off
+    gate_m: float = 0.0015                # samples this far from the pixel's median drop out
+    icp_max_distance_m: float = 0.004     # registration of a neighbour onto the view
+    min_fitness: float = 0.5              # ... used when this share of the face points fits
+    max_rmse_m: float = 0.0015            # ... this closely
+    max_motion_deg: float = 10.0          # ... and the head turned at most this much
+    max_motion_m: float = 0.03            # ... and the face's centre moved at most this far
+    max_spread_m: float = 0.01            # no interpolation across depth edges larger than this
+
+
+@dataclass(frozen=True)
 class Selection:
     blur_sigma_px: float = 1.0            # Gaussian of the LoG, on the face crop
     blur_crop_px: int = 192               # face crop resampled to this width before scoring
@@ -100,6 +114,7 @@ class Settings:
     screening: Screening = field(default_factory=Screening)
     depth: Depth = field(default_factory=Depth)
     selection: Selection = field(default_factory=Selection)
+    fusion: Fusion = field(default_factory=Fusion)
     detector: str = "mediapipe"
     tracking: bool = True                 # video captures: let MediaPipe track between frames
     workers: int = 2                      # landmark detection processes
@@ -111,7 +126,7 @@ class Settings:
     def from_mapping(cls, data: dict[str, Any] | None, source: str = "select_frames settings") -> "Settings":
         data = dict(data or {})
         kw: dict[str, Any] = {}
-        sub = {"screening": Screening, "depth": Depth, "selection": Selection}
+        sub = {"screening": Screening, "depth": Depth, "selection": Selection, "fusion": Fusion}
         for key, value in data.items():
             if key == "groups":
                 kw["groups"] = tuple(_group(name, g, source) for name, g in value.items())
