@@ -156,3 +156,24 @@ def test_optimize_writes_the_offset_under_the_neutral(ict_model, ict_model_dir, 
                   "--set", "weights.identity=0", "--set", "report_identity=false", "--set", "refine.iterations=0")
     assert res.exit_code == 0, res.output
     assert json.loads((tmp_path / "cli" / "optimize.json").read_text())["vertex_refine"] is None
+
+
+def test_cleaner_depth_gets_a_lighter_prior(ict_model, tmp_path):
+    """MAP: the prior was tuned on depth of ~0.3 mm estimated noise; views with half that noise
+    (temporally fused) scale it by (0.15 / 0.3)^2, which follows the depth's detail closer
+    without letting its noise through."""
+    assert VR.prior_scale(np.array([0.15, 0.2, 0.1, 0.15]), 0.3) == pytest.approx(0.25)
+    assert VR.prior_scale(np.array([0.5, 0.4]), 0.3) == 1.0 and VR.prior_scale(np.array([0.1]), 0.0) == 1.0
+    c = _coefficients(ict_model)
+    bump = _bump(ict_model, ict_model.shape(c))
+    views, poses, truth = _scene(ict_model, tmp_path, c, bump, noise_mm=0.15, seed=2)
+    base = ict_model.shape(c)
+    in_bump = bump[np.asarray(ict_model.regions["face_A"]) > 0] > 0.5e-3
+    errs = {}
+    for name, s in (("scaled", S.VertexRefine()), ("tuned", S.VertexRefine(prior_noise_mm=0.0))):
+        r = VR.refine(ict_model, tmp_path, views, poses, 0, c, [0.15] * 4, s, 0.4)
+        errs[name] = _face_error_mm(ict_model, base + r.offset, truth)
+        assert r.info["prior_scale"] == pytest.approx(0.25 if name == "scaled" else 1.0)
+    # achieved: bump 0.014 mm mean (tuned prior 0.024); elsewhere p90 0.033 (0.019), the noise 0.15
+    assert errs["scaled"][in_bump].mean() < 0.8 * errs["tuned"][in_bump].mean()
+    assert np.percentile(errs["scaled"][~in_bump], 90) < 0.08

@@ -71,6 +71,9 @@ class VertexRefine:
     cg_tolerance: float = 1e-6           # relative residual of each linear solve
     move_views: bool = True              # solve a rigid correction of every view but the front, jointly
     pose_ridge: float = 1.0              # weight of |correction|^2 (rad^2, mm^2), > 0: conditioning only
+    prior_noise_mm: float = 0.3          # smooth and ridge were tuned on views of this estimated depth
+                                         # noise (one frame each); cleaner depth (temporally fused)
+                                         # scales both by (median noise / this)^2, never above 1; 0: off
 
 
 @dataclass

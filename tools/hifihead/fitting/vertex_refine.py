@@ -32,7 +32,7 @@ under which the rig adds its blendshapes; optimize writes it into mesh.ply and a
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -207,6 +207,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     target = depth_refine.fused_target(V, F, counts, order, s.voxel_mm * 1e-3)
     sig = np.array([x if x is not None and np.isfinite(x) else noise_reference_mm for x in sigma_mm], np.float64)
     view_w = np.minimum(1.0, (noise_reference_mm / np.maximum(sig, 1e-6)) ** 2)
+    prior = prior_scale(sig, s.prior_noise_mm)
+    s = replace(s, smooth=s.smooth * prior, ridge=s.ridge * prior)
     sample_w = target.weights * view_w[np.asarray(order)][target.group]
     t_data = time.perf_counter()
     Q = smoothness(skin, model.n_vertices, ids)
@@ -215,14 +217,25 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     offset[ids] = h[:, None] * normals_model
     a = np.abs(h) * 1e3
     info.update({"vertices": int(len(ids)), "depth_samples": int(len(target.points)),
-                 "view_weights": {v["group"]: float(w) for v, w in zip(views, view_w)},
+                 "view_weights": {v["group"]: float(w) for v, w in zip(views, view_w)}, "prior_scale": prior,
                  "view_corrections": {views[b]["group"]: {"rotation_deg": rigid.rotation_angle_deg(D[g]),
-                                                          "moves_face_mm": _moved_mm(D[g], placed)}
+                                                          "moves_face_mm": _moved_mm(D[g], placed),
+                                                          "front_camera": D[g].reshape(-1).tolist()}
                                       for g, b in enumerate(order) if g > 0 and s.move_views},
                  "offset_mm": {"mean_abs": float(a.mean()), "p90_abs": float(np.percentile(a, 90)),
                                "max_abs": float(a.max())},
                  "timings": {"fused_depth_s": t_data - t0, "solve_s": time.perf_counter() - t_data}})
     return VertexRefineResult(offset, info)
+
+
+def prior_scale(sigma_mm: np.ndarray, prior_noise_mm: float) -> float:
+    """Scale of the offset's prior (smooth, ridge) for views of estimated depth noise ``sigma_mm``
+    (B,): MAP, the data term weighs 1 / sigma^2 against a fixed prior, so depth cleaner than
+    the ``prior_noise_mm`` the prior was tuned at gets a lighter prior, by (median sigma /
+    prior_noise)^2; never a heavier one (noisier views already count less, ``view_w``)."""
+    if prior_noise_mm <= 0 or not len(sigma_mm):
+        return 1.0
+    return float(min(1.0, (np.median(sigma_mm) / prior_noise_mm) ** 2))
 
 
 def _moved_mm(D: np.ndarray, points: np.ndarray) -> float:
