@@ -213,6 +213,7 @@ select_frames:
     max_motion_deg: 10.0           # ... and the head turned at most this much
     max_motion_m: 0.03             # ... and the face's centre moved at most this far
     max_spread_m: 0.01             # no interpolation across depth edges larger than this
+    bilateral: true                # fuse the bilateral-filtered frames (false: unfiltered ones; docs/select-frames.md)
   detector: mediapipe
   tracking: true                   # video: MediaPipe tracks between frames
   workers: 2                       # landmark detection processes

@@ -133,6 +133,7 @@ def test_video_views_depth_is_fused_with_neighbouring_frames(video, video_views)
         exact = exact.reshape(K.height, K.width)
         i = v["frame"]
         own, _ = register_to_color(cap.depth(i), cap.depth_intrinsics(i), cap.color_intrinsics(i), cap.rotation_to_upright)
+        assert fus["bilateral"] is True                          # the default: filtered frames fused
         own = preprocess(own, Settings().depth)
         fused = artefacts.read_exr(out / v["depth"])
         both = (fused > 0) & (own > 0) & np.isfinite(exact)
@@ -140,7 +141,8 @@ def test_video_views_depth_is_fused_with_neighbouring_frames(video, video_views)
         near = e_own < 0.005                                      # the face, not its silhouette
         ratios.append(np.median(e_fused[near]) / np.median(e_own[near]))
     # achieved: 0.47-0.50 of the own frame's median error, 0.74 on the left view (a 90-frame
-    # capture turns three times as fast between frames as a 240-frame one)
+    # capture turns three times as fast between frames as a 240-frame one); with unfiltered
+    # frames (fusion.bilateral false) 0.44-0.46 / 0.63 of the unfiltered frame's
     assert max(ratios) < 0.9 and np.mean(ratios) < 0.7, ratios
 
 

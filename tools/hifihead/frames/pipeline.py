@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -155,9 +155,9 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
     d2c = registration.get("depth_to_color")
     d2c = None if d2c is None else np.asarray(d2c).reshape(4, 4)
 
-    def frame_depth(i: int):
+    def frame_depth(i: int, depth_settings=settings.depth):
         d, dK = register_to_color(cap.depth(i), cap.depth_intrinsics(i), cap.color_intrinsics(i), rot, d2c)
-        return preprocess(d, settings.depth), dK
+        return preprocess(d, depth_settings), dK
 
     def clean_depth(f: FrameInfo):
         return f, *frame_depth(f.index)
@@ -172,7 +172,11 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
 
     # 4. selection
     t = time.perf_counter()
-    fuse = _Fuser(views, scheme, settings, len(cap) if video else 0, lambda i: frame_depth(i)[0])
+    # fusion.bilateral false: fused views average unfiltered frames, the temporal mean lowering
+    # the noise without the filter's blur (docs/select-frames.md: tuning heads -5 %, test set -1 %)
+    unfiltered = replace(settings.depth, bilateral_diameter=0)
+    fuse = _Fuser(views, scheme, settings, len(cap) if video else 0, lambda i: frame_depth(i)[0],
+                  None if settings.fusion.bilateral else lambda i: frame_depth(i, unfiltered)[0])
     chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces, fuse)
     timings["selection"] = time.perf_counter() - t - fuse.seconds
     timings["fusion"] = fuse.seconds
@@ -188,14 +192,20 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
 class _Fuser:
     """Temporal depth fusion of a chosen view (``fusion.fuse_view``) with its landmarks lifted
     again from the fused depth; a no-op for stills or with ``fusion.frames`` 0. Neighbours'
-    depth comes from the kept frames' (never a fused one) or is loaded."""
+    depth comes from the kept frames' (never a fused one) or is loaded; with ``load_unfiltered``
+    (frame index -> depth without the bilateral filter) the view and its neighbours are fused
+    unfiltered, and a view no neighbour joined keeps its filtered depth."""
 
-    def __init__(self, views: dict[int, View], scheme: L.Scheme, settings: Settings, n_frames: int, load):
+    def __init__(self, views: dict[int, View], scheme: L.Scheme, settings: Settings, n_frames: int, load,
+                 load_unfiltered=None):
         self.views, self.scheme, self.s, self.n_frames, self.load = views, scheme, settings.fusion, n_frames, load
+        self.load_unfiltered = load_unfiltered
         self.original: dict[int, np.ndarray] = {}
         self.seconds = 0.0
 
     def depth(self, i: int) -> np.ndarray:
+        if self.load_unfiltered is not None:
+            return self.load_unfiltered(i)
         if i in self.original:
             return self.original[i]
         return self.views[i].depth if i in self.views else self.load(i)
@@ -204,8 +214,13 @@ class _Fuser:
         if self.n_frames == 0 or self.s.frames <= 0 or v.fusion is not None:
             return
         t = time.perf_counter()
-        self.original[v.frame.index] = v.depth
+        self.original[v.frame.index] = filtered = v.depth
+        if self.load_unfiltered is not None:
+            v.depth = self.load_unfiltered(v.frame.index)
         v.fusion = fuse_view(v, self.scheme, self.n_frames, self.depth, self.s)
+        v.fusion["bilateral"] = self.load_unfiltered is None
+        if self.load_unfiltered is not None and v.fusion["frames_used"] <= 1:
+            v.depth = filtered              # alone: the filter's noise reduction is all there is
         v.points3d = lift(v.frame.landmarks.points, v.depth, v.depth_K, v.color_K)
         self.seconds += time.perf_counter() - t
 

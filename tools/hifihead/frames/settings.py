@@ -85,6 +85,7 @@ class Fusion:
     max_motion_deg: float = 10.0          # ... and the head turned at most this much
     max_motion_m: float = 0.03            # ... and the face's centre moved at most this far
     max_spread_m: float = 0.01            # no interpolation across depth edges larger than this
+    bilateral: bool = True                # fuse bilateral-filtered frames; False: unfiltered ones (the mean replaces the filter's blur)
 
 
 @dataclass(frozen=True)
