@@ -76,14 +76,24 @@ def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_d
 
 def global_albedo(optimize_dir: Path, opt: dict, resolution: int) -> np.ndarray:
     """optimize's global albedo (tile 0) area-resampled to (R, R, 3) float32 linear RGB."""
-    import cv2
+    return resampled(read_global_albedo(optimize_dir, opt), resolution)
 
+
+def read_global_albedo(optimize_dir: Path, opt: dict) -> np.ndarray:
+    """optimize's global albedo as stored, (H, W, >= 3)."""
     path = optimize_dir / opt.get("files", {}).get("albedo", "albedo.exr")
     if not path.is_file():
         raise InputError(path, "optimize's global albedo is missing (regional-fit takes its low band from it)")
     img = artefacts.read_exr(path)
     if img.ndim != 3 or img.shape[2] < 3:
         raise InputError(path, f"albedo of shape {img.shape}, expected (H, W, 3)")
+    return img
+
+
+def resampled(img: np.ndarray, resolution: int) -> np.ndarray:
+    """(H, W, >= 3) -> (R, R, 3) float32: area average when shrinking, bilinear when growing."""
+    import cv2
+
     interp = cv2.INTER_AREA if img.shape[0] > resolution else cv2.INTER_LINEAR
     return cv2.resize(np.ascontiguousarray(img[..., :3], np.float32), (resolution, resolution), interpolation=interp)
 
@@ -105,7 +115,8 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     timings["load_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    reference = global_albedo(optimize_dir, opt, bases.lo) if low_sigma > 0 else None
+    stored = read_global_albedo(optimize_dir, opt) if low_sigma > 0 or global_lips > 0 else None
+    reference = resampled(stored, bases.lo) if low_sigma > 0 else None
     tex = delight.delit_unwrap(views_dir, views_doc, opt, model, V, bases.lo, min_cos=min_cos, shadow=shadow,
                                reference=reference, low_sigma=low_sigma)
     if not tex.covered.any():
@@ -123,7 +134,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     if seam_sigma > 0:
         albedo = albedo + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight, sigma=seam_sigma)
     if global_lips > 0:
-        albedo = regional.blend_global(bases, albedo, global_albedo(optimize_dir, opt, bases.hi), {"lips": global_lips})
+        albedo = regional.blend_global(bases, albedo, resampled(stored, bases.hi), {"lips": global_lips})
     timings["synthesize_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
