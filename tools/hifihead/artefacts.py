@@ -265,8 +265,12 @@ def _mkstemp(prefix: str, suffix: str, dir: Path) -> str:
     return name
 
 
-def write_bytes(path: str | Path, data: bytes | bytearray | memoryview) -> None:
-    """Write encoded bytes (a JPEG as captured, a GLB, a zip) to ``path``, atomically."""
+def write_bytes(path: str | Path, data: bytes | bytearray | memoryview, atomic: bool = True) -> None:
+    """Write encoded bytes (a JPEG as captured, a GLB, a zip) to ``path``, atomically
+    (``atomic=False``: in place, inside a folder written atomically, see ``write_exr``)."""
+    if not atomic:
+        Path(path).write_bytes(data)
+        return
     with atomic_file(path) as tmp:
         tmp.write_bytes(data)
 
@@ -376,9 +380,12 @@ def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> No
 
 
 def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
-              channels: tuple[str, ...] | None = None, compression: str = "zip") -> None:
+              channels: tuple[str, ...] | None = None, compression: str = "zip", atomic: bool = True) -> None:
     """Write a float map (H, W) or (H, W, C) as an EXR, atomically: ZIP-compressed, or with
-    another of OpenEXR's lossless ``compression`` ("rle", "none", ...).
+    another of OpenEXR's lossless ``compression`` ("rle", "none", ...). ``atomic=False``
+    writes in place, for files inside a folder that is itself written atomically
+    (``atomic_dir``): its rename publishes them all at once, and a temporary file and a
+    rename per file cost ~0.6 ms of CPU each (ingest writes 240 depth maps).
 
     Default channel names: Y for one channel, R,G,B(,A) for three or four.
     """
@@ -391,7 +398,7 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
     spec.channelnames = channels
     spec.attribute("compression", compression)
     spec.attribute("DateTime", "")             # else OpenImageIO stamps capDate: reruns would differ
-    with atomic_file(path) as tmp:
+    with (atomic_file(path) if atomic else contextlib.nullcontext(Path(path))) as tmp:
         out = oiio.ImageOutput.create(str(tmp))
         if out is None:
             raise OutputError(path, f"cannot write EXR: {oiio.geterror() or 'no EXR writer'}")

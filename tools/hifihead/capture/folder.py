@@ -117,7 +117,7 @@ class CaptureWriter:
             rel_color = f"color/{name}.jpg"
             # the header's size: select-frames decodes every frame's pixels, ingest need not
             shape = artefacts.encoded_image_size(bytes(color), where)
-            artefacts.write_bytes(self._tmp / rel_color, bytes(color))
+            artefacts.write_bytes(self._tmp / rel_color, bytes(color), atomic=False)   # the folder is atomic
         else:
             rel_color = f"color/{name}.png"
             shape = color.shape
@@ -134,7 +134,7 @@ class CaptureWriter:
         rel_depth = f"depth/{name}.exr"
         # RLE, not ZIP: the same pixels, 2.2x less CPU to write (the zeros of a phone's depth
         # compress as well; files ~1.5x ZIP's size) and faster to read
-        artefacts.write_exr(self._tmp / rel_depth, depth, compression="rle")
+        artefacts.write_exr(self._tmp / rel_depth, depth, compression="rle", atomic=False)
         entry: dict[str, Any] = {"index": i, "timestamp": float(timestamp), "color": rel_color,
                                  "depth": rel_depth, "depth_valid_fraction": round(float(valid.mean()), 4)}
         if confidence is not None:
