@@ -59,6 +59,29 @@ def test_a_face_shapes_own_coherence_is_no_terrace():
         assert Q.depth_quality(z, ok, focal_px=420.0).step_mm == 0.0
 
 
+def test_terrace_step_follows_the_complex_coherence_definition():
+    """The float32 cos / sin coherence decides as |mean exp(2 pi i z / q)| in complex128 does."""
+    q = np.arange(0.3, 2.0 + 1e-9, 0.02)
+
+    def reference(z, smooth):
+        def r(x):
+            return np.abs(np.exp(2j * np.pi * (x[None] - x.mean()) / q[:, None]).mean(axis=1))
+        peak = r(z) - r(smooth) > 5.0 / np.sqrt(len(z))
+        return float(q[np.flatnonzero(peak)[-1]]) if peak.any() else 0.0
+
+    rng = np.random.default_rng(5)
+    v, u = np.mgrid[0:150, 0:150] / 150
+    found = 0
+    for step in (0.4, 0.9, 1.1, 1.7):
+        z = 450 + 60 * u + 20 * (v - 0.5) ** 2 + rng.normal(0, 0.1, u.shape)
+        for zz in (z, cv2.GaussianBlur(np.round(z / step) * step, (0, 0), 1.0)):
+            smooth = Q.smoothed(zz, np.ones(zz.shape, bool))
+            got = Q.terrace_step(zz.ravel(), smooth.ravel())
+            assert got == reference(zz.ravel(), smooth.ravel())
+            found += got > 0
+    assert found >= 3                                              # the terraced maps are found
+
+
 def test_smoothed_terraces_are_found_and_their_pixels_count_as_fewer_samples():
     z, m = _slanted_face_depth(200)
     z = 0.45 + 4 * (z - 0.45)                                      # ~ face-like depth range (60 mm)
