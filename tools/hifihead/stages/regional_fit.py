@@ -51,9 +51,17 @@ import click
 @click.option("--global-lips", type=float, default=None,
               help="Share (0-1) of optimize's global albedo blended into the lips, where the de-lit unwrap is "
                    "poorest; 0 = the regional fit alone.  [default: the library's]")
+@click.option("--capture-detail", type=float, default=1.0, show_default=True,
+              help="Scale of the per-region gains with which the band the views resolve below the fit's texel "
+                   "(a de-lit unwrap at 512 px) replaces the fit's own band there; 0 = off.")
+@click.option("--fine-band", type=float, default=1.0, show_default=True,
+              help="Share of the fit's detail finer than that band kept (other heads' detail: 0 = drop it).")
+@click.option("--normal-sigma", type=float, default=None,
+              help="Gaussian sigma (fraction of the UV tile) of the normal map's smoothing; 0 = the bases' "
+                   "synthesis as it is.  [default: the library's]")
 def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
                  w_tv: float, ridge: float, seam_sigma: float, low_sigma: float | None, feather: float | None,
-                 global_lips: float | None) -> None:
+                 global_lips: float | None, capture_detail: float, fine_band: float, normal_sigma: float | None) -> None:
     """Fit the regional texture bases to the de-lit VIEWS (select-frames) using OPTIMIZE's
     shape, poses and lighting; write the hi-resolution albedo and normal maps into OUT.
 
@@ -67,11 +75,16 @@ def regional_fit(views: Path, optimize: Path, out: Path, bases_dir: Path, model_
 
     The names keep "_2048" / "_512" whatever the bases' resolutions (the JSON has them).
     """
-    from ..texture import delight, pipeline, regional
+    from ..texture import delight, detail, pipeline, regional
+
+    if capture_detail < 0 or not 0 <= fine_band <= 1 or (normal_sigma is not None and normal_sigma < 0):
+        raise click.BadParameter("need --capture-detail >= 0, 0 <= --fine-band <= 1, --normal-sigma >= 0")
 
     doc = pipeline.run(views, optimize, out, bases_dir, model_dir, hi=hi, w_tv=w_tv, ridge=ridge, seam_sigma=seam_sigma,
                        low_sigma=delight.LOW_SIGMA if low_sigma is None else low_sigma,
                        feather=regional.FEATHER_SIGMA if feather is None else feather,
-                       global_lips=regional.GLOBAL_SHARE["lips"] if global_lips is None else global_lips)
+                       global_lips=regional.GLOBAL_SHARE["lips"] if global_lips is None else global_lips,
+                       capture_detail=capture_detail, fine_band=fine_band,
+                       normal_sigma=detail.NORMAL_SIGMA if normal_sigma is None else normal_sigma)
     click.echo(f"wrote {out}: {doc['resolution']['hi']} px albedo + normal, coverage {doc['coverage']:.2f}, "
                f"{doc['timings']['total_s']:.2f} s")

@@ -24,7 +24,7 @@ from ..color import srgb_encode
 from ..errors import InputError
 from ..model import package
 from . import bases as tb
-from . import delight, regional
+from . import delight, detail, regional
 
 FORMAT = "hifihead.regional-fit/1"
 VIEWS_FORMAT = "hifihead.views/1"
@@ -65,13 +65,17 @@ def run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_d
         hi: int | None = None, w_tv: float = regional.W_TV, ridge: float = regional.RIDGE,
         min_cos: float = delight.MIN_COS, shadow: float = delight.SHADOW, seam_sigma: float = 0.0,
         low_sigma: float = delight.LOW_SIGMA, feather: float = regional.FEATHER_SIGMA,
-        global_lips: float = regional.GLOBAL_SHARE["lips"]) -> dict:
+        global_lips: float = regional.GLOBAL_SHARE["lips"], capture_detail: float = 1.0, fine_band: float = 1.0,
+        normal_sigma: float = detail.NORMAL_SIGMA) -> dict:
     """Run regional-fit; writes OUT atomically and returns the regional-fit.json document.
     seam_sigma > 0 adds ``regional.residual_correction`` with that sigma (lo texels);
-    global_lips is the lips' share of optimize's global albedo (``regional.blend_global``)."""
+    global_lips is the lips' share of optimize's global albedo (``regional.blend_global``);
+    capture_detail scales the gains of the de-lit unwrap's band (``detail.transfer``, 0 = off),
+    fine_band the fit's finer detail kept there; normal_sigma smooths the normal map
+    (``detail.smooth_normals``, 0 = the bases' synthesis as it is)."""
     with single_threaded():
         return _run(views_dir, optimize_dir, out, bases_dir, model_dir, hi, w_tv, ridge, min_cos, shadow, seam_sigma,
-                    low_sigma, feather, global_lips)
+                    low_sigma, feather, global_lips, capture_detail, fine_band, normal_sigma)
 
 
 def global_albedo(optimize_dir: Path, opt: dict, resolution: int) -> np.ndarray:
@@ -100,7 +104,7 @@ def resampled(img: np.ndarray, resolution: int) -> np.ndarray:
 
 def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_dir: Path, hi: int | None,
          w_tv: float, ridge: float, min_cos: float, shadow: float, seam_sigma: float, low_sigma: float,
-         feather: float, global_lips: float) -> dict:
+         feather: float, global_lips: float, capture_detail: float, fine_band: float, normal_sigma: float) -> dict:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     opt = artefacts.read_json(optimize_dir / "optimize.json", OPTIMIZE_FORMAT)
@@ -115,7 +119,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     timings["load_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    stored = read_global_albedo(optimize_dir, opt) if low_sigma > 0 or global_lips > 0 else None
+    stored = read_global_albedo(optimize_dir, opt) if low_sigma > 0 or global_lips > 0 or capture_detail > 0 else None
     reference = resampled(stored, bases.lo) if low_sigma > 0 else None
     tex = delight.delit_unwrap(views_dir, views_doc, opt, model, V, bases.lo, min_cos=min_cos, shadow=shadow,
                                reference=reference, low_sigma=low_sigma)
@@ -135,7 +139,16 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
         albedo = albedo + regional.residual_correction(bases, coeffs, tex.albedo, tex.weight, sigma=seam_sigma)
     if global_lips > 0:
         albedo = regional.blend_global(bases, albedo, resampled(stored, bases.hi), {"lips": global_lips})
+    normal = detail.smooth_normals(normal, normal_sigma)
     timings["synthesize_s"] = time.perf_counter() - t
+    if capture_detail > 0:
+        t = time.perf_counter()
+        fine = delight.delit_unwrap(views_dir, views_doc, opt, model, V, detail.RESOLUTION, min_cos=min_cos,
+                                    shadow=shadow, reference=resampled(stored, detail.RESOLUTION) if low_sigma > 0 else None,
+                                    low_sigma=low_sigma)
+        albedo = detail.transfer(albedo, fine.albedo, fine.covered, bases.labels_hi, bases.regions,
+                                 share=capture_detail, fine=fine_band)
+        timings["detail_s"] = time.perf_counter() - t
 
     t = time.perf_counter()
     files = {"albedo": "albedo_2048.exr", "albedo_preview": "albedo_2048.png", "normal": "normal_2048.exr",
@@ -165,7 +178,9 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
                                if len(bases.index_lo[k]) else 0.0}
                         for k, (name, c) in enumerate(coeffs.items())},
             "settings": {"w_tv": w_tv, "ridge": ridge, "min_cos": min_cos, "shadow": shadow, "seam_sigma": seam_sigma,
-                         "low_sigma": low_sigma, "feather": feather, "global_lips": global_lips},
+                         "low_sigma": low_sigma, "feather": feather, "global_lips": global_lips,
+                         "capture_detail": capture_detail, "fine_band": fine_band, "normal_sigma": normal_sigma,
+                         "detail_resolution": detail.RESOLUTION},
             "coverage": float(tex.covered[inside].mean()),
             "views": tex.views,
             "timings": timings,
