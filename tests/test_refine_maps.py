@@ -58,10 +58,10 @@ def test_refine_maps_writes_contract_outputs(setup):
     tmp, face, albedo, normal = setup
     out = tmp / "out"
     r = _run(["refine-maps", str(tmp / "regional"), "--out", str(out), "--networks", str(tmp / "nets"),
-              "--tile", "32", "--overlap", "8", "--threads", "1"])
+              "--tile", "32", "--overlap", "8", "--threads", "1", "--normals", "network"])
     assert r.exit_code == 0, r.output
     doc = artefacts.read_json(out / "refine-maps.json", "hifihead.refine-maps/1")
-    assert doc["resolution"] == R and doc["tiles"]["albedo"] >= 4
+    assert doc["resolution"] == R and doc["tiles"]["albedo"] >= 4 and doc["tiles"]["normal"] >= 4
     a, n = artefacts.read_exr(out / "albedo.exr"), artefacts.read_exr(out / "normal.exr")
     assert a.shape == n.shape == (R, R, 3)
     assert np.allclose(np.linalg.norm(n, axis=-1), 1, atol=2e-3)
@@ -70,6 +70,19 @@ def test_refine_maps_writes_contract_outputs(setup):
     assert np.allclose(a[:3, :3], albedo[:3, :3], atol=2e-3)
     assert artefacts.read_image(out / "albedo.png").shape == (R, R, 3)
     assert artefacts.read_image(out / "normal.png").shape == (R, R, 3)
+
+
+def test_refine_maps_passes_the_fitted_normals_through_by_default(setup):
+    tmp, face, albedo, normal = setup
+    out = tmp / "out"
+    r = _run(["refine-maps", str(tmp / "regional"), "--out", str(out), "--networks", str(tmp / "nets"),
+              "--tile", "32", "--overlap", "8", "--threads", "1"])
+    assert r.exit_code == 0, r.output
+    doc = artefacts.read_json(out / "refine-maps.json", "hifihead.refine-maps/1")
+    assert doc["normals"] == "fit" and doc["tiles"]["normal"] == 0
+    n = artefacts.read_exr(out / "normal.exr")
+    assert np.abs(n - normal).max() < 2e-3                       # half-float EXR
+    assert np.abs(artefacts.read_exr(out / "albedo.exr") - albedo)[face].mean() > 1e-4
 
 
 def _fails(args, out, match):

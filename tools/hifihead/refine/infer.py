@@ -86,13 +86,19 @@ def tiled_residual(net: Generator, x: np.ndarray, face: np.ndarray, s: TileSetti
     return out / np.maximum(weight, 1e-6), n
 
 
+NORMALS = ("network", "fit")
+
+
 def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
-           settings: TileSettings = TileSettings()) -> tuple[np.ndarray, np.ndarray, dict]:
+           settings: TileSettings = TileSettings(), normals: str = "network") -> tuple[np.ndarray, np.ndarray, dict]:
     """Refined (albedo linear (R, R, 3), unit normal (R, R, 3)) float32 and timings/tile counts.
 
     albedo: fitted linear RGB (R, R, 3); normal: fitted unit tangent-space normals (R, R, 3);
-    R must be the networks' resolution (checked by the caller).
+    R must be the networks' resolution (checked by the caller). normals: "network" (the normal
+    net on the refined albedo and the fitted normals) or "fit" (the fitted normals pass through).
     """
+    if normals not in NORMALS:
+        raise ValueError(f"normals must be one of {NORMALS}, not {normals!r}")
     torch.set_num_threads(settings.threads)
     t0 = time.perf_counter()
     blend = cv2.GaussianBlur(cv2.dilate(nets.face.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32),
@@ -110,17 +116,21 @@ def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
         ref_a = fit_a + blend * (cal - fit_a)
     t1 = time.perf_counter()
     fit_n = np.asarray(normal, np.float32)
-    # the normal net reads the albedo net's own output, as in training
-    res_n, n_n = tiled_residual(nets.normal, np.concatenate([net_a, fit_n, noise[..., :nets.normal.spec.noise_channels]], -1),
-                                active, settings)
-    ref_n = fit_n + blend * res_n
-    ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
-    if scale is not None:
+    if normals == "fit":
+        ref_n, n_n = fit_n.copy(), 0
+    else:
+        # the normal net reads the albedo net's own output, as in training
+        res_n, n_n = tiled_residual(nets.normal, np.concatenate([net_a, fit_n, noise[..., :nets.normal.spec.noise_channels]], -1),
+                                    active, settings)
+        ref_n = fit_n + blend * res_n
+        ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
+    if scale is not None and normals == "network":
         # onto the unit normals: the net's raw output is not unit length (its loss sees it normalised)
         ref_n = ref_n + blend * calibrate.normal_detail(fit_n, scale, nets.resolution / 1024)
         ref_n /= np.maximum(np.linalg.norm(ref_n, axis=-1, keepdims=True), 1e-6)
     t2 = time.perf_counter()
-    stats = {"tiles": {"albedo": n_a, "normal": n_n, "size": min(settings.tile, albedo.shape[0]),
+    stats = {"normals": normals,
+             "tiles": {"albedo": n_a, "normal": n_n, "size": min(settings.tile, albedo.shape[0]),
                        "overlap": settings.overlap},
              "seconds": {"albedo": round(t1 - t0, 3), "normal": round(t2 - t1, 3)}}
     if report is not None:

@@ -19,12 +19,16 @@ import numpy as np
 @click.option("--threads", type=int, default=2, show_default=True, help="Torch CPU threads.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
               help="Where the networks run: auto = CUDA when torch sees a GPU, else CPU.")
+@click.option("--normals", type=click.Choice(["network", "fit"]), default="fit", show_default=True,
+              help="Normal map: the regional fit's passed through, or the normal network's (which makes the "
+                   "fit's smoothed map worse: +0.005 deg on the tuning heads, docs/refine.md).")
 def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overlap: int, threads: int,
-                device: str) -> None:
+                device: str, normals: str) -> None:
     """Refine the regional fit's maps in REGIONAL (a regional-fit folder) into OUT.
 
-    The albedo network adds detail (pores, brow hairs) to the fitted albedo; the normal
-    network takes the refined albedo with the fitted normal map. Inference runs in
+    The albedo network adds detail (pores, brow hairs) to the fitted albedo; the normal map is
+    the fit's (``--normals network``: the normal network on the refined albedo and the fitted
+    normal map). Inference runs in
     overlapping, cross-faded tiles over the face; texels off the face pass through.
 
     OUT gets refine-maps.json (schema data_schema/refine-maps.v1.schema.json), albedo.exr
@@ -52,7 +56,7 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
     t1 = time.perf_counter()
     albedo, normal, stats = infer.refine(nets, fitted.albedo, fitted.normal,
                                          infer.TileSettings(tile=tile, overlap=overlap, threads=threads,
-                                                            device=str(dev)))
+                                                            device=str(dev)), normals=normals)
     t2 = time.perf_counter()
     with artefacts.atomic_dir(out) as tmp:
         artefacts.write_exr(tmp / "albedo.exr", albedo, half=True)
@@ -65,7 +69,7 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
                "files": {"albedo": "albedo.exr", "albedo_png": "albedo.png", "normal": "normal.exr",
                          "normal_png": "normal.png"},
                "normal_convention": "tangent space: x = +u tangent, y = +v bitangent (OpenGL Y+), z = surface normal",
-               "tiles": stats["tiles"], "device": str(dev),
+               "tiles": stats["tiles"], "device": str(dev), "normals": normals,
                "timings": {"read_s": round(t1 - t0, 3), **{f"{k}_s": v for k, v in stats["seconds"].items()},
                            "write_s": round(time.perf_counter() - t2, 3)}}
         artefacts.write_json(tmp / "refine-maps.json", doc, "hifihead.refine-maps/1")
