@@ -16,6 +16,7 @@ gains of the other heads unless --gains is given) and eval_texture.py's face PSN
 full (all fitted), keep (fit 1 | fitted), drop (fit 0 | fitted), drop2 (fit 0 | the two coarser),
 drop1 (fit 0 | the coarsest), swap3 (fit 1, 1, 1, 0 | the coarsest: texture.detail with
 fine = 1 and no keep), swap3k (as swap3 with the fit's coarsest band's share fitted too).
+--scales S...: also score the combination with the gains times S (the "x 2 / x 3" rows).
 """
 import argparse
 import json
@@ -101,13 +102,12 @@ def main():
         s_reg = srgb_encode(np.clip(reg, 0, 1)).astype(np.float32)
         s_dl = np.where(cov[..., None], srgb_encode(np.clip(dl, 0, 1)), s_reg).astype(np.float32)
         s_t = srgb_encode(np.clip(truth, 0, 1)).astype(np.float32)
-        # gain-match the de-lit map to the regional per channel (its scale is the view's)
+        # the bands' support must not reach past the seen face texels
         inner = cv2.erode((mask & cov).astype(np.uint8), np.ones((2 * r + 1,) * 2, np.uint8)) > 0
         data[name] = dict(truth=truth, reg=reg, mask=mask, inner=inner, Br=bands(s_reg, scale),
                           Bd=bands(s_dl, scale), Bt=bands(s_t, scale), s_reg=s_reg)
     nb = len(SIGMAS)
     print("per band correlation with the truth's band (pooled over heads, sRGB channels), regional | de-lit", a.res)
-    stats = {}
     for k, reg_name in enumerate(bases.regions):
         line = f"  {reg_name:9s}"
         for b in range(nb):
