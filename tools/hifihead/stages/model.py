@@ -112,6 +112,37 @@ def build_head(population: Path, out: Path, model_dir: Path, components: int | N
     v = built.variance
     click.echo(f"wrote {path}: {built.n_components} modes over {len(built.vertices)} vertices "
                f"({100 * float(v[:min(10, len(v))].sum() / max(v.sum(), 1e-30)):.1f}% variance in the first 10)")
+@model.command("combine")
+@click.argument("augmented", type=click.Path(path_type=Path, exists=True, file_okay=False))
+@click.option("--base", "base_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
+              help="Model package whose whole-head modes come first (the one AUGMENTED was built from).")
+@click.option("--out", required=True, type=click.Path(path_type=Path), help="Package folder to write.")
+def combine(augmented: Path, base_dir: Path, out: Path) -> None:
+    """One shape basis from BASE's whole-head modes and the augmented face basis AUGMENTED.
+
+    AUGMENTED: a 'hifihead build-3dmm' package. OUT is a package like it whose identity.npy is
+    BASE's modes (unchanged, first) followed by the augmented modes' part on face_A that BASE's
+    modes do not span (orthogonalised, re-diagonalised: one standard deviation each), carried
+    over intermediate_C by a biharmonic fall-off; the mean is AUGMENTED's on face_A and
+    BASE's, moved by BASE's modes' prediction from the face, elsewhere (augment.combine).
+    """
+    from ..augment import combine as comb
+    from ..model import package
+
+    aug = package.load(augmented)
+    base = package.load(base_dir)
+    try:
+        new = comb.combine(base, aug)
+    except ValueError as e:
+        raise click.ClickException(f"{augmented}: {e}") from None
+    extra = {p.name: p.read_bytes() for p in Path(augmented).iterdir()
+             if p.is_file() and p.suffix in ("", ".txt", ".json") and p.name != "model.json"}
+    path = package.save(new, out, extra)
+    c = new.manifest["combined"]
+    click.echo(f"wrote {path}: {c['base_modes']} base modes + {c['residual_modes']} augmented face directions "
+               f"(of {c['augmented_modes']})")
+
+
 @model.command("build-texture-bases")
 @click.argument("dataset", type=click.Path(path_type=Path))
 @click.option("--out", required=True, type=click.Path(path_type=Path),
