@@ -115,3 +115,13 @@ def test_model_combine_cli_writes_a_loadable_package(packages, ict_model_dir, tm
     m = package.load(tmp_path / "combined")
     assert m.identity.shape == (15, base.n_vertices, 3) and m.manifest["combined"]["residual_modes"] == 3
     assert (tmp_path / "combined" / "build-3dmm-log.json").exists()
+
+
+def test_max_modes_keeps_the_largest_augmented_directions(packages):
+    base, aug, out = packages
+    k0 = len(base.identity)
+    two = comb.combine(base, aug, max_modes=2)
+    assert len(two.identity) == k0 + 2 and two.manifest["combined"]["residual_modes"] == 2
+    assert np.allclose(two.identity[k0:], out.identity[k0:k0 + 2], atol=1e-9)
+    sig = out.manifest["combined"]["residual_sigma_rms_mm"]
+    assert sig == sorted(sig, reverse=True)

@@ -41,22 +41,25 @@ def split_on_face(base_face: np.ndarray, fields: np.ndarray) -> tuple[np.ndarray
     return coef, fields - proj @ q.T
 
 
-def residual_modes(residuals: np.ndarray, min_rms_m: float) -> tuple[np.ndarray, np.ndarray]:
+def residual_modes(residuals: np.ndarray, min_rms_m: float,
+                   max_modes: int | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(modes (J, D), sigmas (J,)): the principal directions of the residuals (K, D) of
     standard-normal modes, each scaled to one standard deviation (its singular value), in
     decreasing order; those whose per-vertex RMS (sigma / sqrt(D / 3)) is below ``min_rms_m``
-    are dropped (directions the base already spans)."""
+    are dropped (directions the base already spans), and at most ``max_modes`` kept."""
     _, s, vt = np.linalg.svd(residuals, full_matrices=False)
     rms = s / np.sqrt(residuals.shape[1] / 3)
-    keep = rms >= min_rms_m
+    keep = np.flatnonzero(rms >= min_rms_m)[:max_modes]
     return s[keep, None] * vt[keep], s[keep]
 
 
-def combine(base: MorphableModel, augmented: MorphableModel, min_rms_m: float = 1e-6) -> MorphableModel:
+def combine(base: MorphableModel, augmented: MorphableModel, min_rms_m: float = 1e-6,
+            max_modes: int | None = None) -> MorphableModel:
     """A copy of ``augmented`` whose identity basis (K0 + J, N, 3) is the base's K0 modes
     followed by the J augmented face directions orthogonal to them on face_A, carried over
     intermediate_C, and whose mean is as the module docstring says. Both packages must share
-    the topology (the augmented one was built with ``--model`` = base)."""
+    the topology (the augmented one was built with ``--model`` = base). ``max_modes``: keep at
+    most this many augmented directions (the largest; default all)."""
     if base.n_vertices != augmented.n_vertices or not np.array_equal(base.triangles, augmented.triangles):
         raise ValueError("base and augmented packages do not share a topology")
     n = base.n_vertices
@@ -68,7 +71,7 @@ def combine(base: MorphableModel, augmented: MorphableModel, min_rms_m: float = 
 
     u_face = u[:, face].reshape(len(u), -1)
     _, res = split_on_face(u_face, w)
-    modes, sigmas = residual_modes(res, min_rms_m)
+    modes, sigmas = residual_modes(res, min_rms_m, max_modes)
     c_mean, r_mean = split_on_face(u_face, change)
 
     fields = np.zeros((1 + len(modes), n, 3))
@@ -89,5 +92,5 @@ def combine(base: MorphableModel, augmented: MorphableModel, min_rms_m: float = 
     manifest["combined"] = {"base_model": base.manifest.get("name"), "base_modes": int(len(u)),
                             "augmented_modes": int(len(w)), "residual_modes": int(len(modes)),
                             "residual_sigma_rms_mm": [float(x) for x in sigmas / np.sqrt(len(face)) * 1e3],
-                            "min_rms_m": min_rms_m}
+                            "min_rms_m": min_rms_m, "max_modes": max_modes}
     return replace(augmented, mean=mean.astype(np.float32), identity=identity, manifest=manifest)

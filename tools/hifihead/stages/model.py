@@ -117,7 +117,9 @@ def build_head(population: Path, out: Path, model_dir: Path, components: int | N
 @click.option("--base", "base_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
               help="Model package whose whole-head modes come first (the one AUGMENTED was built from).")
 @click.option("--out", required=True, type=click.Path(path_type=Path), help="Package folder to write.")
-def combine(augmented: Path, base_dir: Path, out: Path) -> None:
+@click.option("--max-modes", type=int, default=None,
+              help="Keep at most this many augmented directions, the largest [default: all].")
+def combine(augmented: Path, base_dir: Path, out: Path, max_modes: int | None) -> None:
     """One shape basis from BASE's whole-head modes and the augmented face basis AUGMENTED.
 
     AUGMENTED: a 'hifihead build-3dmm' package. OUT is a package like it whose identity.npy is
@@ -132,7 +134,7 @@ def combine(augmented: Path, base_dir: Path, out: Path) -> None:
     aug = package.load(augmented)
     base = package.load(base_dir)
     try:
-        new = comb.combine(base, aug)
+        new = comb.combine(base, aug, max_modes=max_modes)
     except ValueError as e:
         raise click.ClickException(f"{augmented}: {e}") from None
     extra = {p.name: p.read_bytes() for p in Path(augmented).iterdir()
