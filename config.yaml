@@ -64,7 +64,7 @@ texture:
 # hifihead/fitting/settings.py (defaults shown; any may be left out). Units of the weights:
 # linear RGB, mm^2 of depth, px^2 of a 300-px crop, coefficients in std.
 optimize:
-  model: models/ict        # shape basis of fit-init and optimize (or build_3dmm.out, e.g. models/augmented)
+  model: models/combined   # shape basis of fit-init and optimize (build_3dmm.combined; or models/ict)
   geometry_first:          # Gauss-Newton geometry first, then albedo + light solved and polished by Adam
     enabled: true          # false: the joint Adam loop of `iterations` steps (slower)
     iterations: 20         # Adam steps of the polish
@@ -106,15 +106,22 @@ head:
   # 0 (D alone) is closer to the truth on B and C and creases less (docs/head.md)
   back_weight: 0.0
 
-# build-3dmm (`snakemake build_3dmm`): the source population and the augmented basis.
+# build-3dmm (`snakemake build_3dmm`): the source population, the augmented basis and the
+# default shape basis of fit-init and optimize (`combined`: ICT's 100 whole-head modes + the
+# augmented face directions they lack, `hifihead model combine`; docs/build-3dmm.md). The
+# default fit was measured with these sizes (the paper's set is 100,000: ~3x the build time);
+# 100 heads / 10,000 build in a fifth of the time but fit the mouth no better than ICT.
 build_3dmm:
   population: data/population
   n_heads: 200
   shard_size: 20      # heads per population job
   seed: 0
-  resolution: 2048    # albedo / normal maps of the population (build-3dmm uses the meshes)
-  n_generated: 100000
+  resolution: 64      # albedo / normal maps of the population (build-3dmm uses only the meshes,
+                      # identical at any map size)
+  n_generated: 30000  # ~18 min wall, 9.5 min CPU at load ~10
   out: models/augmented
+  combined: models/combined
+  combined_modes: 60  # the largest augmented directions (more let the depth fit reshape the lips)
 
 # rig: the ARKit blendshapes (hifihead rig). method: how ICT's expression shapes reach the
 # completed head: additive (ICT's offsets as they are; seals lids and lips best, docs/rig.md)

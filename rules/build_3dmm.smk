@@ -85,3 +85,25 @@ rule build_3dmm:
     shell:
         "{params.hifihead} build-3dmm {params.population:q} --model {input.model:q} --out {output.basis:q} "
         "--n-generated {params.b3_n_generated} --seed {params.b3_seed} > {log:q} 2>&1"
+
+
+rule combine_basis:
+    input:
+        augmented=rules.build_3dmm.output.basis,
+        model=MODEL_DIR,
+    output:
+        basis=directory(B3["combined"]),
+    params:
+        hifihead=HIFIHEAD,
+        b3_combined_modes=B3["combined_modes"],
+    log:
+        "logs/combine_basis.log",
+    threads: 1
+    resources:
+        mem_mb=4000,
+        runtime=20,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{params.hifihead} model combine {input.augmented:q} --base {input.model:q} --out {output.basis:q} "
+        "--max-modes {params.b3_combined_modes} > {log:q} 2>&1"
