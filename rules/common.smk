@@ -11,8 +11,8 @@ from snakemake.settings.types import DeploymentMethod
 
 RESULTS = config["results"]
 MODEL_DIR = config["model"]["package"]
-# The shape basis of fit-init and optimize (config optimize.model: the ICT import or the
-# augmented basis of build-3dmm); both stages must fit the same one.
+# The shape basis of fit-init and optimize (config optimize.model: by default the combined
+# basis of rule combine_basis, or the ICT import); both stages must fit the same one.
 FIT_MODEL = (config.get("optimize") or {}).get("model") or MODEL_DIR
 
 

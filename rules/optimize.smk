@@ -1,6 +1,6 @@
 # optimize: multiview RGB-D optimisation of identity, albedo, per-view lighting and poses
 # (hifihead optimize), from the selected views and fit-init. config.yaml: optimize (model =
-# the shape basis: the ICT package, or the augmented basis from build-3dmm; every other key
+# the shape basis: by default build_3dmm.combined (rule combine_basis), or the ICT package; every other key
 # is a setting of hifihead/fitting/settings.py, passed as --set KEY=VALUE).
 
 OPT = config.get("optimize", {}) or {}

@@ -40,7 +40,8 @@ class Settings:
     held_out: int = 200          # generated models beyond n_generated, for the evaluation
     extend_c: str = "off"        # off: modes zero outside face_A; harmonic: every mode (and the
                                  # mean's change) carried over intermediate_C to zero at back_head_B
-                                 # (extend_over_c; not yet measured on fits, hence off)
+                                 # (extend_over_c; through the fits it fixes the border band but
+                                 # not the lips: docs/build-3dmm.md, hence off)
 
 
 def source_meshes(dataset: Path) -> list[Path]:
