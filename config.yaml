@@ -87,6 +87,7 @@ optimize:
     smooth: 30.0           # thin-plate weight of the offset (h in mm)
     ridge: 0.3             # weight of |h|^2: holds the offset where the depth says little
     move_views: true       # a rigid correction of every view but the front, solved with the offset
+    filter_blur: true      # the blur of select-frames' depth filter (views.json depth_blur_px) forward-modelled
     prior_noise_mm: 0.3    # smooth and ridge were tuned at this depth noise; cleaner (fused) depth
                            # scales both by (the views' median estimated noise / this)^2 (<= 1); 0: off
   expressions: []          # e.g. [jawOpen, mouthSmile_L, mouthSmile_R] (the output stays neutral)

@@ -134,6 +134,7 @@ def test_video_views_depth_is_fused_with_neighbouring_frames(video, video_views)
         i = v["frame"]
         own, _ = register_to_color(cap.depth(i), cap.depth_intrinsics(i), cap.color_intrinsics(i), cap.rotation_to_upright)
         assert fus["bilateral"] is True                          # the default: filtered frames fused
+        assert v["depth_blur_px"] == pytest.approx(0.983, abs=1e-3)   # the filter's blur, for optimize
         own = preprocess(own, Settings().depth)
         fused = artefacts.read_exr(out / v["depth"])
         both = (fused > 0) & (own > 0) & np.isfinite(exact)
@@ -199,6 +200,7 @@ def test_four_stills(video, ict_model_dir, run_cli):
         assert at_face < 0.0012
     assert front["relative_pose_method"] == "identity"
     assert all(v["depth_fusion"] is None for v in views["views"])   # stills: one frame each
+    assert all(v["depth_blur_px"] == pytest.approx(0.983, abs=1e-3) for v in views["views"])   # still filtered
 
 
 def test_single_front_still_reports_missing_groups(video, ict_model_dir, run_cli):

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from hifihead import artefacts
+from hifihead.fitting import quality as Q
 from hifihead.fitting import settings as S
 from hifihead.fitting import vertex_refine as VR
 from hifihead.geometry import vertex_normals
@@ -31,8 +32,10 @@ def _bump(model, V: np.ndarray) -> np.ndarray:
     return 1.5e-3 * np.exp(-0.5 * (np.linalg.norm(V - centre, axis=1) / 8e-3) ** 2)
 
 
-def _scene(model, root, c, displacement: np.ndarray | None, noise_mm: float = 0.0, seed: int = 0):
-    """views/ with depth only of the face (shape c + displacement along the normals); returns
+def _scene(model, root, c, displacement: np.ndarray | None, noise_mm: float = 0.0, seed: int = 0,
+           blur_px: float = 0.0):
+    """views/ with depth only of the face (shape c + displacement along the normals), blurred by a
+    Gaussian of ``blur_px`` (recorded as views.json's depth_blur_px) when > 0; returns
     (views.json entries, poses (B, 4, 4), truth vertices (N, 3))."""
     rng = np.random.default_rng(seed)
     V = model.shape(c)
@@ -47,10 +50,12 @@ def _scene(model, root, c, displacement: np.ndarray | None, noise_mm: float = 0.
         r = D.render(torch.tensor((V @ T[:3, :3].T + T[:3, 3])[None]), torch.tensor(tris), intr, SIZE, SIZE)
         depth = r.depth[0].numpy()
         depth = np.where(depth > 0, depth + rng.normal(0, noise_mm * 1e-3, depth.shape), 0.0)
+        if blur_px > 0:
+            depth = Q.normalized_blur(depth, depth > 0, blur_px)
         (root / g).mkdir(parents=True)
         artefacts.write_exr(root / g / "depth.exr", depth.astype(np.float32))
         views.append({"group": g, "frame": 0, "depth": f"{g}/depth.exr", "color_intrinsics": K_json,
-                      "depth_intrinsics": K_json})
+                      "depth_intrinsics": K_json, **({"depth_blur_px": blur_px} if blur_px > 0 else {})})
         poses.append(T)
     return views, np.stack(poses), V
 
@@ -194,3 +199,27 @@ def test_cleaner_depth_gets_a_lighter_prior(ict_model, tmp_path):
     # achieved: bump 0.014 mm mean (tuned prior 0.024); elsewhere p90 0.033 (0.019), the noise 0.15
     assert errs["scaled"][in_bump].mean() < 0.8 * errs["tuned"][in_bump].mean()
     assert np.percentile(errs["scaled"][~in_bump], 90) < 0.08
+
+
+def test_the_depth_filter_blur_is_forward_modelled(ict_model, tmp_path):
+    """Depth blurred by a 1 px Gaussian (select-frames' bilateral filter acts so on skin) rounds
+    the nose, lips and the bump; with the blur the views record forward-modelled the refined face
+    is closer to the truth than when the blurred depth is taken as it is."""
+    from hifihead.frames.depth import filter_blur_px
+    from hifihead.frames.settings import Depth
+
+    # OpenCV's 5 px disc with spatial sigma 2 px has the second moment of a 0.98 px Gaussian
+    assert filter_blur_px(Depth()) == pytest.approx(0.983, abs=0.002)
+    assert filter_blur_px(Depth(bilateral_diameter=0)) == 0.0
+    c = _coefficients(ict_model)
+    bump = _bump(ict_model, ict_model.shape(c))
+    views, poses, truth = _scene(ict_model, tmp_path, c, bump, blur_px=1.0)
+    base = ict_model.shape(c)
+    errs = {}
+    for on in (True, False):
+        r = VR.refine(ict_model, tmp_path, views, poses, 0, c, [0.2] * 4, S.VertexRefine(filter_blur=on), 0.4)
+        errs[on] = _face_error_mm(ict_model, base + r.offset, truth)
+        assert r.info["blur"][0] == ({"step_m": 0.0, "offset_m": 0.0, "blur_px": 1.0} if on else None)
+    # achieved: 0.0074 mm mean with the forward model, 0.0355 without (p90 0.008 / 0.099)
+    assert errs[True].mean() < 0.02 and errs[True].mean() < 0.5 * errs[False].mean(), \
+        (errs[True].mean(), errs[False].mean())

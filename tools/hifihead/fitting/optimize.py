@@ -1043,7 +1043,7 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
     tv = time.perf_counter()
     res.identity_offset, res.vertex_refine, vr_notes = vertex_refine.after_optimize(
         model, Path(views_dir), vdoc, views, res.poses, res.params.identity.detach().cpu().numpy().astype(np.float64),
-        pb.depth_quality, s)
+        pb.depth_quality, s, res.refine)
     res.timings["vertex_refine_s"] = time.perf_counter() - tv
     res.notes[:0] = notes + vr_notes
     res.timings["setup_s"] = t_setup

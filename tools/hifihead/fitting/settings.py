@@ -88,6 +88,9 @@ class VertexRefine:
     prior_noise_mm: float = 0.3          # smooth and ridge were tuned on views of this estimated depth
                                          # noise (one frame each); cleaner depth (temporally fused)
                                          # scales both by (median noise / this)^2, never above 1; 0: off
+    filter_blur: bool = True             # forward-model the blur of the filter select-frames applied to each
+                                         # view's depth (views.json depth_blur_px): data corrected by
+                                         # z_m - G * z_m of the basis shape (false: off)
 
 
 @dataclass

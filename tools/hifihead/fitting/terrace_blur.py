@@ -70,7 +70,7 @@ def blur_offset(depth: np.ndarray, zm: np.ndarray, t: Terraces, quantised: bool)
     the test scene, against 0.21)."""
     valid = depth > 0
     drawn = valid & (zm > 0)
-    zq = Q.quantise(zm, t.step_m, t.offset_m) if quantised else zm
+    zq = Q.quantise(zm, t.step_m, t.offset_m) if quantised and t.step_m > 0 else zm
     return np.where(drawn, zm - Q.normalized_blur(np.where(drawn, zq, depth), valid, t.blur_px), 0.0)
 
 

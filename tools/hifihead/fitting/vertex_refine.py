@@ -47,6 +47,7 @@ from ..register.surface import Surface, boundary_edge_mask, boundary_vertex_mask
 from . import depth_refine
 from . import depth_surface as DS
 from . import surface_fit as SF
+from . import terrace_blur as TB
 from .settings import VertexRefine
 
 SKIN_PARTS = ("face", "head_neck")
@@ -186,12 +187,16 @@ def _preconditioner(A: sparse.csr_matrix, n: int, free: int) -> LinearOperator:
 
 def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray, front: int,
            identity: np.ndarray, sigma_mm: list[float], s: VertexRefine, noise_reference_mm: float,
-           drop: list[np.ndarray | None] | None = None) -> VertexRefineResult:
+           drop: list[np.ndarray | None] | None = None,
+           terraces: list | None = None) -> VertexRefineResult:
     """The identity offset (N, 3) of the fitted face ``model.shape(identity)`` placed in the
     views by ``poses`` (B, 4, 4 model -> camera; ``views`` their views.json entries, ``front``
     the reference), toward the views' fused depth less ``drop`` (per view None or an (H, W)
     bool mask of depth pixels: facial hair). ``sigma_mm`` (B,): each view's estimated depth
-    noise (nan: unknown); a view noisier than ``noise_reference_mm`` counts (ref / sigma)^2."""
+    noise (nan: unknown); a view noisier than ``noise_reference_mm`` counts (ref / sigma)^2.
+    ``terraces``: per view None or the ``terrace_blur.Terraces`` the depth refinement found
+    (forward-modelled here too; the other views get the filter blur their entry records,
+    ``depth_blur_px``, with ``s.filter_blur``)."""
     t0 = time.perf_counter()
     poses = np.asarray(poses, np.float64)
     ids, skin = refined_vertices(model)
@@ -202,7 +207,12 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     placed = rigid.apply(T, full[ids])
     normals = normals_model @ T[:3, :3].T
     to_front = [T @ np.linalg.inv(P) for P in poses]
-    V, F, counts = DS.fused_depth(views_dir, views, to_front, Surface(placed, tris), s.crop_mm * 1e-3, drop=drop)
+    per_view = [t if t is not None else filter_blur(v) if s.filter_blur else None
+                for v, t in zip(views, terraces or [None] * len(views))]
+    offsets = blur_offsets(model, views_dir, views, poses, full, per_view, drop) \
+        if any(t is not None for t in per_view) else None
+    V, F, counts = DS.fused_depth(views_dir, views, to_front, Surface(placed, tris), s.crop_mm * 1e-3, drop=drop,
+                                  offsets=offsets)
     order = [front] + [b for b in range(len(views)) if b != front]
     target = depth_refine.fused_target(V, F, counts, order, s.voxel_mm * 1e-3)
     sig = np.array([x if x is not None and np.isfinite(x) else noise_reference_mm for x in sigma_mm], np.float64)
@@ -217,6 +227,7 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     offset[ids] = h[:, None] * normals_model
     a = np.abs(h) * 1e3
     info.update({"vertices": int(len(ids)), "depth_samples": int(len(target.points)),
+                 "blur": [None if t is None else t.to_dict() for t in per_view],
                  "view_weights": {v["group"]: float(w) for v, w in zip(views, view_w)}, "prior_scale": prior,
                  "view_corrections": {views[b]["group"]: {"rotation_deg": rigid.rotation_angle_deg(D[g]),
                                                           "moves_face_mm": _moved_mm(D[g], placed),
@@ -226,6 +237,28 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
                                "max_abs": float(a.max())},
                  "timings": {"fused_depth_s": t_data - t0, "solve_s": time.perf_counter() - t_data}})
     return VertexRefineResult(offset, info)
+
+
+def filter_blur(view: dict):
+    """The ``terrace_blur.Terraces`` (no step) of the filter blur a views.json entry records
+    (``depth_blur_px``), or None without one (views written before it was recorded: none)."""
+    b = float(view.get("depth_blur_px") or 0.0)
+    return TB.Terraces(0.0, 0.0, b) if b > 0 else None
+
+
+def blur_offsets(model: package.MorphableModel, views_dir: Path, views: list[dict], poses: np.ndarray,
+                 shape: np.ndarray, terraces: list, drop: list[np.ndarray | None] | None) -> list[np.ndarray | None]:
+    """Per view None or the (H, W) correction z_m - G * Q(z_m) of its depth
+    (``terrace_blur.blur_offset``; Q only for terraces with a step) for the model ``shape``
+    (N, 3, model frame) placed by ``poses`` (B, 4, 4), ``terraces`` per view (None: left as
+    it is). select-frames' bilateral filter (and the fusion's resampling) act on the face as a
+    Gaussian of ~1 depth pixel, which rounds the nose, lips and eye corners by a few tenths of
+    a millimetre; corrected, the refinement fits the data the unblurred face would have given.
+    The basis shape stands in for the face: the correction depends on its curvature, which the
+    basis already has to ~0.3 mm (the refined shape in a second pass: 0.126 -> 0.123 mm on the
+    tuning heads, for another solve)."""
+    ftris = np.asarray(model.triangles)[model.face_triangles()]
+    return TB.offsets(views_dir, views, poses, shape, ftris, terraces, True, drop)
 
 
 def prior_scale(sigma_mm: np.ndarray, prior_noise_mm: float) -> float:
@@ -244,10 +277,12 @@ def _moved_mm(D: np.ndarray, points: np.ndarray) -> float:
 
 
 def after_optimize(model: package.MorphableModel, views_dir: Path, vdoc: dict, crops: list, poses: np.ndarray,
-                   identity: np.ndarray, depth_quality: list | None, s) -> tuple[np.ndarray | None, dict | None, list[str]]:
+                   identity: np.ndarray, depth_quality: list | None, s,
+                   refine_info: dict | None = None) -> tuple[np.ndarray | None, dict | None, list[str]]:
     """optimize's last step: (offset (N, 3) or None, diagnostics or None, notes) for the
     optimised ``identity`` and ``poses`` (B, 4, 4) of the ``crops`` (``fitting.crops.ViewCrop``)
-    with settings ``s`` (``fitting.settings.Settings``)."""
+    with settings ``s`` (``fitting.settings.Settings``); ``refine_info``: the depth
+    refinement's diagnostics (its terraces, when it found some, are forward-modelled here too)."""
     from ..errors import InputError
     vr = s.vertex_refine
     if not vr.enabled:
@@ -260,8 +295,11 @@ def after_optimize(model: package.MorphableModel, views_dir: Path, vdoc: dict, c
     front = next((i for i, v in enumerate(crops) if v.group == "front"), 0)
     sigma = [q.sigma_mm for q in depth_quality] if depth_quality else [float("nan")] * len(crops)
     try:
+        found = ((refine_info or {}).get("terrace_blur") or {}).get("views")
+        terraces = [None if t is None else TB.Terraces(**t) for t in found] \
+            if found is not None and len(found) == len(crops) else None
         r = refine(model, views_dir, [used[v.group] for v in crops], poses, front, identity, sigma, vr,
-                   s.depth_noise_reference_mm, drop=[v.hair_mask_depth for v in crops])
+                   s.depth_noise_reference_mm, drop=[v.hair_mask_depth for v in crops], terraces=terraces)
     except InputError as e:                 # e.g. depth almost all holes: keep the basis shape
         return None, None, [f"vertex refinement skipped: {e}"]
     return r.offset, r.info, []

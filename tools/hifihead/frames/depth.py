@@ -131,6 +131,20 @@ def preprocess(depth: np.ndarray, s: Depth) -> np.ndarray:
     return d
 
 
+def filter_blur_px(s: Depth) -> float:
+    """Gaussian sigma (depth pixels) with the second moment of ``preprocess``'s bilateral filter
+    on skin (depth steps far below its range sigma, so only the spatial kernel acts): OpenCV's
+    window is the disc of radius diameter // 2, weighted by the spatial Gaussian. The filter
+    rounds a surface as a Gaussian of this sigma does, by ~ sigma^2 / 2 times its Laplacian;
+    the fit forward-models that (``fitting.vertex_refine``). 0 without the filter."""
+    r = s.bilateral_diameter // 2
+    if s.bilateral_diameter <= 1 or r < 1:
+        return 0.0
+    x, y = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1))
+    w = np.exp(-(x ** 2 + y ** 2) / (2 * s.bilateral_sigma_px ** 2)) * (x ** 2 + y ** 2 <= r * r)
+    return float(np.sqrt((w * x ** 2).sum() / w.sum()))
+
+
 def lift(points: np.ndarray, depth: np.ndarray, depth_K: Intrinsics, color_K: Intrinsics,
          max_spread_m: float = 0.01) -> np.ndarray:
     """3D points (N, 3) in the colour camera frame (metres) of colour-image points (N, 2),

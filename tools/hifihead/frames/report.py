@@ -14,6 +14,7 @@ import numpy as np
 from .. import artefacts
 from ..capture.camera import rotate_image
 from ..capture.folder import Capture
+from . import depth as D
 from . import landmarks as L
 from .screening import DEFECTS, FrameInfo
 from .selection import View
@@ -111,6 +112,8 @@ def write(out: Path, cap: Capture, model_dir: Path, model, scheme: L.Scheme, set
                        "icp": v.icp.get("report")}
             p2 = f.landmarks.points
             p3 = v.points3d
+            # fused from unfiltered frames: no filter blur (the temporal mean stands in for it)
+            depth_blur = 0.0 if v.fusion and not v.fusion.get("bilateral", True) else D.filter_blur_px(settings.depth)
             entries.append({
                 "group": g, "frame": f.index, "timestamp": cap.frames[f.index].timestamp,
                 "source": cap.frames[f.index].source, "color": color_rel, "depth": f"{g}/depth.exr",
@@ -121,6 +124,7 @@ def write(out: Path, cap: Capture, model_dir: Path, model, scheme: L.Scheme, set
                 "rough_pose": f.pose.to_json(),
                 "front_to_view": np.round(rel, 7).reshape(-1).tolist(), "relative_pose_method": method,
                 "blur_score": round(f.sharpness, 3), "rigidity": rig, "depth_fusion": v.fusion,
+                "depth_blur_px": round(depth_blur, 4),
             })
         views_json = {
             "capture": os.path.relpath(cap.root.resolve(), out.resolve().parent),
