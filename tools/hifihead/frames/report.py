@@ -112,8 +112,10 @@ def write(out: Path, cap: Capture, model_dir: Path, model, scheme: L.Scheme, set
                        "icp": v.icp.get("report")}
             p2 = f.landmarks.points
             p3 = v.points3d
-            # fused from unfiltered frames: no filter blur (the temporal mean stands in for it)
-            depth_blur = 0.0 if v.fusion and not v.fusion.get("bilateral", True) else D.filter_blur_px(settings.depth)
+            # fused from unfiltered frames: no filter blur (the temporal mean stands in for it);
+            # a view no neighbour joined keeps its filtered depth
+            unfiltered = bool(v.fusion) and not v.fusion.get("bilateral", True) and v.fusion["frames_used"] > 1
+            depth_blur = 0.0 if unfiltered else D.filter_blur_px(settings.depth)
             entries.append({
                 "group": g, "frame": f.index, "timestamp": cap.frames[f.index].timestamp,
                 "source": cap.frames[f.index].source, "color": color_rel, "depth": f"{g}/depth.exr",
