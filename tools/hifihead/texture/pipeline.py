@@ -119,7 +119,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     timings["load_s"] = time.perf_counter() - t0
 
     t = time.perf_counter()
-    stored = read_global_albedo(optimize_dir, opt) if low_sigma > 0 or global_lips > 0 or capture_detail > 0 else None
+    stored = read_global_albedo(optimize_dir, opt) if low_sigma > 0 or global_lips > 0 else None
     reference = resampled(stored, bases.lo) if low_sigma > 0 else None
     tex = delight.delit_unwrap(views_dir, views_doc, opt, model, V, bases.lo, min_cos=min_cos, shadow=shadow,
                                reference=reference, low_sigma=low_sigma)
@@ -143,9 +143,10 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     timings["synthesize_s"] = time.perf_counter() - t
     if capture_detail > 0:
         t = time.perf_counter()
-        fine = delight.delit_unwrap(views_dir, views_doc, opt, model, V, detail.RESOLUTION, min_cos=min_cos,
-                                    shadow=shadow, reference=resampled(stored, detail.RESOLUTION) if low_sigma > 0 else None,
-                                    low_sigma=low_sigma)
+        # bases whose low resolution is the detail's (real captures' default, 512) unwrapped it already
+        fine = tex if bases.lo == detail.RESOLUTION else delight.delit_unwrap(
+            views_dir, views_doc, opt, model, V, detail.RESOLUTION, min_cos=min_cos, shadow=shadow,
+            reference=resampled(stored, detail.RESOLUTION) if low_sigma > 0 else None, low_sigma=low_sigma)
         albedo = detail.transfer(albedo, fine.albedo, fine.covered, bases.labels_hi, bases.regions,
                                  share=capture_detail, fine=fine_band)
         timings["detail_s"] = time.perf_counter() - t
