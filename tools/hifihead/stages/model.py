@@ -112,6 +112,8 @@ def build_head(population: Path, out: Path, model_dir: Path, components: int | N
     v = built.variance
     click.echo(f"wrote {path}: {built.n_components} modes over {len(built.vertices)} vertices "
                f"({100 * float(v[:min(10, len(v))].sum() / max(v.sum(), 1e-30)):.1f}% variance in the first 10)")
+
+
 @model.command("combine")
 @click.argument("augmented", type=click.Path(path_type=Path, exists=True, file_okay=False))
 @click.option("--base", "base_dir", type=click.Path(path_type=Path), default=Path("models/ict"), show_default=True,
@@ -129,6 +131,7 @@ def combine(augmented: Path, base_dir: Path, out: Path, max_modes: int | None) -
     BASE's, moved by BASE's modes' prediction from the face, elsewhere (augment.combine).
     """
     from ..augment import combine as comb
+    from ..errors import InputError
     from ..model import package
 
     aug = package.load(augmented)
@@ -136,7 +139,7 @@ def combine(augmented: Path, base_dir: Path, out: Path, max_modes: int | None) -
     try:
         new = comb.combine(base, aug, max_modes=max_modes)
     except ValueError as e:
-        raise click.ClickException(f"{augmented}: {e}") from None
+        raise InputError(augmented, str(e)) from None
     extra = {p.name: p.read_bytes() for p in Path(augmented).iterdir()
              if p.is_file() and p.suffix in ("", ".txt", ".json") and p.name != "model.json"}
     path = package.save(new, out, extra)
