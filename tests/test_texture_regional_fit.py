@@ -138,6 +138,23 @@ def test_delighting_divides_out_the_shading(scene, ict_model):
     assert all(v["dropped_grazing"] > 0 for v in lit.views)
 
 
+def test_several_resolutions_in_one_pass_give_each_resolutions_own_map(scene, ict_model):
+    """regional-fit unwraps the bases' resolution and the detail's in one pass (the views'
+    images, z-buffers and hulls made once): the maps are those of one call per resolution."""
+    root, _ = scene
+    views = artefacts.read_json(root / "views" / "views.json")
+    opt = artefacts.read_json(root / "optimize" / "optimize.json")
+    V = artefacts.read_ply(root / "optimize" / "mesh.ply")["vertices"].astype(np.float64)
+    ref = pipeline.global_albedo(root / "optimize", opt, 2 * LO)
+    joint = delight.delit_unwraps(root / "views", views, opt, ict_model, V, [LO, 2 * LO], references=[None, ref])
+    alone = [delight.delit_unwrap(root / "views", views, opt, ict_model, V, LO),
+             delight.delit_unwrap(root / "views", views, opt, ict_model, V, 2 * LO, reference=ref)]
+    for a, b in zip(joint, alone):
+        assert a.albedo.shape == b.albedo.shape and a.covered.any()
+        assert np.array_equal(a.albedo, b.albedo) and np.array_equal(a.weight, b.weight)
+        assert a.views == b.views
+
+
 def test_low_band_from_the_global_albedo_removes_a_wrong_lighting(scene, ict_model):
     """One view's SH 25 % too bright and tinted (optimize's lighting can be far off on a
     view): its de-lit map is too dark there; taking each view's low band from the global

@@ -57,10 +57,33 @@ def bake_texels(layout: TexelLayout, vertices: np.ndarray, normals: np.ndarray, 
     return P, N
 
 
+@dataclass
+class Visibility:
+    """What a view's camera sees of a shape, independent of the UV resolution: the z-buffer
+    depth (H, W) float32 of the nearest surface and the solid mask (H, W) uint8, the
+    rendered silhouette eroded by ``edge_px``."""
+    depth: np.ndarray
+    solid: np.ndarray
+
+
+def view_visibility(vertices_cam: np.ndarray, triangles: np.ndarray, K: Intrinsics, edge_px: int = 2) -> Visibility:
+    """Z-buffer of the shape (N, 3) in the camera frame, all triangles (F, 3) (eyes and mouth
+    occlude too). Pixels within ``edge_px`` of the silhouette are not solid: a small shape or
+    pose error there samples background."""
+    V = np.asarray(vertices_cam, np.float64)
+    vz = np.where(V[:, 2] > 1e-9, V[:, 2], 1.0)
+    frag = rasterize(np.stack([K.fx * V[:, 0] / vz + K.cx, K.fy * V[:, 1] / vz + K.cy], axis=1), triangles,
+                     K.width, K.height, depth=V[:, 2])
+    solid = frag.mask.astype(np.uint8)
+    if edge_px > 0:
+        solid = cv2.erode(solid, np.ones((2 * edge_px + 1,) * 2, np.uint8))
+    return Visibility(frag.depth, solid)
+
+
 def unwrap_view(vertices_cam: np.ndarray, normals_cam: np.ndarray | None, triangles: np.ndarray,
                 layout: TexelLayout, image: np.ndarray, K: Intrinsics, depth_tol: float = 0.004,
-                edge_px: int = 2, texels: tuple[np.ndarray, np.ndarray] | None = None
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                edge_px: int = 2, texels: tuple[np.ndarray, np.ndarray] | None = None,
+                visibility: Visibility | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Partial texture of one view.
 
     vertices_cam, normals_cam: (N, 3) fitted shape in the view's camera frame; triangles (F, 3)
@@ -71,27 +94,25 @@ def unwrap_view(vertices_cam: np.ndarray, normals_cam: np.ndarray | None, triang
     texels: optional (points, normals) (R, R, 3) of the texels in this camera frame, e.g.
     ``bake_texels`` once in model coordinates, moved rigidly per view (barycentric
     interpolation commutes with rigid motions); then ``normals_cam`` is not used.
+    visibility: the view's ``view_visibility`` of the same shape, when several layouts are
+    unwrapped from one view (it does not depend on the layout); then ``edge_px`` is its.
     """
     if texels is None:
         P = bake(layout, vertices_cam, triangles).astype(np.float64)
         N = bake(layout, normals_cam, triangles).astype(np.float64)
     else:
         P, N = (np.asarray(x, np.float64) for x in texels)
-    V = np.asarray(vertices_cam, np.float64)
-    vz = np.where(V[:, 2] > 1e-9, V[:, 2], 1.0)
-    frag = rasterize(np.stack([K.fx * V[:, 0] / vz + K.cx, K.fy * V[:, 1] / vz + K.cy], axis=1), triangles,
-                     K.width, K.height, depth=V[:, 2])            # visibility: z-buffer depth per pixel
+    if visibility is None:
+        visibility = view_visibility(vertices_cam, triangles, K, edge_px)
     inside = layout.mask & (P[..., 2] > 1e-3)
     z = np.where(inside, P[..., 2], 1.0)
     px = K.fx * P[..., 0] / z + K.cx
     py = K.fy * P[..., 1] / z + K.cy
     ix, iy = np.rint(px).astype(np.int64), np.rint(py).astype(np.int64)
     inside &= (ix >= 0) & (ix < K.width) & (iy >= 0) & (iy < K.height)
-    d = frag.depth[np.clip(iy, 0, K.height - 1), np.clip(ix, 0, K.width - 1)]
-    solid = frag.mask.astype(np.uint8)
-    if edge_px > 0:
-        solid = cv2.erode(solid, np.ones((2 * edge_px + 1,) * 2, np.uint8))
-    hit = solid[np.clip(iy, 0, K.height - 1), np.clip(ix, 0, K.width - 1)] > 0
+    ix, iy = np.clip(ix, 0, K.width - 1), np.clip(iy, 0, K.height - 1)
+    d = visibility.depth[iy, ix]
+    hit = visibility.solid[iy, ix] > 0
     visible = inside & hit & (np.abs(d - P[..., 2]) < depth_tol)
     ray = P / np.maximum(np.linalg.norm(P, axis=-1, keepdims=True), 1e-12)
     n = N / np.maximum(np.linalg.norm(N, axis=-1, keepdims=True), 1e-12)

@@ -101,18 +101,34 @@ def delit_unwrap(views_dir: Path, views_doc: dict, optimize_doc: dict, model: Mo
     map takes its low band from it (``low_band_match``, sigma = low_sigma x R texels) before
     the views are blended, so the views agree where they meet.
     """
+    return delit_unwraps(views_dir, views_doc, optimize_doc, model, vertices, [resolution], min_cos=min_cos,
+                         shadow=shadow, levels=levels, references=[reference], low_sigma=low_sigma)[0]
+
+
+def delit_unwraps(views_dir: Path, views_doc: dict, optimize_doc: dict, model: MorphableModel,
+                  vertices: np.ndarray, resolutions: list[int], min_cos: float = MIN_COS, shadow: float = SHADOW,
+                  levels: int = 5, references: list[np.ndarray | None] | None = None,
+                  low_sigma: float = LOW_SIGMA) -> list[DelitTexture]:
+    """``delit_unwrap`` at several resolutions at once, the same maps as one call each: each
+    view's image, z-buffer and landmark hull are made once (they do not depend on R).
+
+    references: per resolution, (R, R, 3) optimize's global albedo at that R or None."""
+    references = list(references) if references is not None else [None] * len(resolutions)
+    if len(references) != len(resolutions):
+        raise ValueError("one reference (or None) per resolution")
     by_key = {(v["group"], int(v["frame"])): v for v in views_doc["views"]}
     used = optimize_doc["views_used"]
-    layout = T.texel_layout(model.uv, model.triangle_uv, model.face_triangles(), resolution)
-    colours, weights, hulls, stats = [], [], [], []
-    neutral = T.bake_texels(layout, vertices, vertex_normals(vertices, model.triangles), model.triangles)
+    layouts = [T.texel_layout(model.uv, model.triangle_uv, model.face_triangles(), r) for r in resolutions]
+    neutral_normals = vertex_normals(vertices, model.triangles)
+    neutral = [T.bake_texels(lay, vertices, neutral_normals, model.triangles) for lay in layouts]
+    per_res: list[dict[str, list]] = [{"colours": [], "weights": [], "hulls": [], "stats": []} for _ in resolutions]
     for u in used:
         v = by_key.get((u["group"], int(u["frame"])))
         if v is None:
             raise InputError(views_dir / "views.json", f"view {u['group']} frame {u['frame']} of optimize.json is missing")
         expressions = u.get("expressions") or {}
         V = view_shape(model, vertices, expressions)
-        P, N = T.bake_texels(layout, V, vertex_normals(V, model.triangles), model.triangles) if expressions else neutral
+        normals = vertex_normals(V, model.triangles) if expressions else None
         M = np.asarray(u["model_to_camera"], np.float64).reshape(4, 4)
         R, t = M[:3, :3], M[:3, 3]
         K = Intrinsics.from_json(v["color_intrinsics"])
@@ -120,36 +136,57 @@ def delit_unwrap(views_dir: Path, views_doc: dict, optimize_doc: dict, model: Mo
         if img.ndim != 3 or img.shape[0] != K.height or img.shape[1] != K.width:
             raise InputError(views_dir / v["color"], f"image shape {img.shape} does not match its intrinsics")
         lin = srgb_decode(img[..., :3].astype(np.float32) / 255.0)
-        Pc, Nc = P @ R.T + t, N @ R.T
-        col, w, pix = T.unwrap_view(V @ R.T + t, None, model.triangles, layout, lin, K, texels=(Pc, Nc))
-        n = Nc / np.maximum(np.linalg.norm(Nc, axis=-1, keepdims=True), 1e-12)
-        irr = irradiance(n, u["sh"])
-        seen = w > 0
-        # per channel: optimize's SH can make one channel's irradiance small or even negative
-        # on some normals while the luminance looks fine (seen on a held-out head)
-        median = np.median(irr[seen], axis=0) if seen.any() else np.ones(3, np.float32)
-        grazing = seen & (w < min_cos)
-        shadowed = seen & ~grazing & (irr < shadow * median).any(axis=-1)
-        delit = col / np.maximum(irr, 1e-3)
-        implausible = seen & ~grazing & ~shadowed & (delit > 1.2).any(axis=-1)    # no diffuse albedo is > 1
-        w = np.where(grazing | shadowed | implausible, 0.0, w).astype(np.float32)
-        delit = np.where((w > 0)[..., None], delit, 0.0).astype(np.float32)
-        if reference is not None and low_sigma > 0 and (w > 0).any():
-            delit = low_band_match(delit, w > 0, reference, low_sigma * resolution)
+        Vc = V @ R.T + t
+        seen_by_camera = T.view_visibility(Vc, model.triangles, K)
         pts2d = np.array([[np.nan, np.nan] if p is None else p for p in v["landmarks"]["points2d"]], np.float64)
-        hulls.append(T.sample_mask(T.hull_mask(pts2d, K), pix))
-        colours.append(delit), weights.append(w)
-        stats.append({"group": u["group"], "frame": int(u["frame"]), "texels_seen": int(seen.sum()),
-                      "dropped_grazing": int(grazing.sum()), "dropped_shadow": int(shadowed.sum()),
-                      "dropped_implausible": int(implausible.sum()),
-                      "median_irradiance": float(luminance(median))})
+        hull = T.hull_mask(pts2d, K)
+        for k, (layout, res, ref) in enumerate(zip(layouts, resolutions, references)):
+            P, N = T.bake_texels(layout, V, normals, model.triangles) if expressions else neutral[k]
+            Pc, Nc = P @ R.T + t, N @ R.T
+            col, w, pix = T.unwrap_view(Vc, None, model.triangles, layout, lin, K, texels=(Pc, Nc),
+                                        visibility=seen_by_camera)
+            delit, w, stat = _delight_view(col, w, Nc, u["sh"], min_cos, shadow)
+            if ref is not None and low_sigma > 0 and (w > 0).any():
+                delit = low_band_match(delit, w > 0, ref, low_sigma * res)
+            acc = per_res[k]
+            acc["hulls"].append(T.sample_mask(hull, pix))
+            acc["colours"].append(delit), acc["weights"].append(w)
+            acc["stats"].append({"group": u["group"], "frame": int(u["frame"]), **stat})
     names = [u["group"] for u in used]
     front = names.index("front") if "front" in names else 0
-    masks = T.view_masks(weights, hulls, front=front)
-    blend, covered = T.pyramid_blend(colours, masks, levels=levels)
+    return [_blend(acc, layout, front, levels) for acc, layout in zip(per_res, layouts)]
+
+
+def _delight_view(col: np.ndarray, w: np.ndarray, Nc: np.ndarray, sh27, min_cos: float, shadow: float
+                  ) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """One view's unwrapped colour (R, R, 3) and cos weight (R, R), texel normals Nc (R, R, 3)
+    in its camera -> de-lit map, the weight with grazing, shadowed and implausible texels
+    dropped (0), and the texel counts."""
+    n = Nc / np.maximum(np.linalg.norm(Nc, axis=-1, keepdims=True), 1e-12)
+    irr = irradiance(n, sh27)
+    seen = w > 0
+    # per channel: optimize's SH can make one channel's irradiance small or even negative
+    # on some normals while the luminance looks fine (seen on a held-out head)
+    median = np.median(irr[seen], axis=0) if seen.any() else np.ones(3, np.float32)
+    grazing = seen & (w < min_cos)
+    shadowed = seen & ~grazing & (irr < shadow * median).any(axis=-1)
+    delit = col / np.maximum(irr, 1e-3)
+    implausible = seen & ~grazing & ~shadowed & (delit > 1.2).any(axis=-1)    # no diffuse albedo is > 1
+    w = np.where(grazing | shadowed | implausible, 0.0, w).astype(np.float32)
+    delit = np.where((w > 0)[..., None], delit, 0.0).astype(np.float32)
+    return delit, w, {"texels_seen": int(seen.sum()), "dropped_grazing": int(grazing.sum()),
+                      "dropped_shadow": int(shadowed.sum()), "dropped_implausible": int(implausible.sum()),
+                      "median_irradiance": float(luminance(median))}
+
+
+def _blend(acc: dict[str, list], layout: T.TexelLayout, front: int, levels: int) -> DelitTexture:
+    """The views' de-lit maps of one resolution assigned (``view_masks``) and pyramid-blended."""
+    weights = acc["weights"]
+    masks = T.view_masks(weights, acc["hulls"], front=front)
+    blend, covered = T.pyramid_blend(acc["colours"], masks, levels=levels)
     covered &= layout.mask
     weight = np.where(covered, (masks * np.stack(weights)).sum(0), 0.0).astype(np.float32)
-    for s, m in zip(stats, masks):
+    for s, m in zip(acc["stats"], masks):
         s["texels_used"] = int((m > 0).sum())
     return DelitTexture(np.where(covered[..., None], np.clip(blend, 0.0, 1.0), 0.0).astype(np.float32),
-                        weight, covered, stats)
+                        weight, covered, acc["stats"])

@@ -120,9 +120,15 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
 
     t = time.perf_counter()
     stored = read_global_albedo(optimize_dir, opt) if low_sigma > 0 or global_lips > 0 else None
-    reference = resampled(stored, bases.lo) if low_sigma > 0 else None
-    tex = delight.delit_unwrap(views_dir, views_doc, opt, model, V, bases.lo, min_cos=min_cos, shadow=shadow,
-                               reference=reference, low_sigma=low_sigma)
+    # the capture's detail band is unwrapped at its own resolution in the same pass (bases whose
+    # low resolution is the detail's, real captures' default 512, need only the one map)
+    resolutions = [bases.lo]
+    if capture_detail > 0 and bases.lo != detail.RESOLUTION:
+        resolutions.append(detail.RESOLUTION)
+    texs = delight.delit_unwraps(views_dir, views_doc, opt, model, V, resolutions, min_cos=min_cos, shadow=shadow,
+                                 references=[resampled(stored, r) if low_sigma > 0 else None for r in resolutions],
+                                 low_sigma=low_sigma)
+    tex, fine = texs[0], texs[-1]
     if not tex.covered.any():
         raise InputError(views_dir, "no face texel is visible in any view")
     inside = bases.labels_lo != 255
@@ -143,10 +149,6 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
     timings["synthesize_s"] = time.perf_counter() - t
     if capture_detail > 0:
         t = time.perf_counter()
-        # bases whose low resolution is the detail's (real captures' default, 512) unwrapped it already
-        fine = tex if bases.lo == detail.RESOLUTION else delight.delit_unwrap(
-            views_dir, views_doc, opt, model, V, detail.RESOLUTION, min_cos=min_cos, shadow=shadow,
-            reference=resampled(stored, detail.RESOLUTION) if low_sigma > 0 else None, low_sigma=low_sigma)
         albedo = detail.transfer(albedo, fine.albedo, fine.covered, bases.labels_hi, bases.regions,
                                  share=capture_detail, fine=fine_band)
         timings["detail_s"] = time.perf_counter() - t
