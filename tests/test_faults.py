@@ -250,7 +250,9 @@ def test_a_signal_mid_stage_removes_the_partial_output(tmp_path, sig, code):
     out = tmp_path / "cap"
     out.mkdir()
     (out / "capture.json").write_text("the previous run's")  # an earlier output stays as it was
-    proc = hifihead("ingest", src, "--out", out)
+    # as from a terminal: a test run started by `cmd &` in a script inherits SIGINT ignored,
+    # which the stage rightly keeps (nohup's convention)
+    proc = hifihead("ingest", src, "--out", out, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     writing = lambda: any(len(list(t.glob("depth/*.exr"))) >= 5 for t in tmp_path.glob(".cap.*.tmp"))  # noqa: E731
     assert wait_for(writing), proc.communicate()[0]
     proc.send_signal(sig)
