@@ -77,6 +77,22 @@ def test_melanin_round_trip():
         assert got == pytest.approx((e, p), rel=1e-3, abs=1e-3)
 
 
+def test_melanin_of_colours_no_pigment_mix_makes_is_scipys_nnls():
+    """Colours outside the two pigments' cone (one pigment or none at the optimum) get
+    scipy's non-negative least squares answer."""
+    from scipy.optimize import nnls
+
+    A = np.stack([colour.EUMELANIN, colour.PHEOMELANIN], axis=1)
+    rng = np.random.default_rng(3)
+    on_axis = 0
+    for rgb in rng.random((500, 3)) ** rng.uniform(0.3, 3.0, (500, 1)):
+        b = -np.log(np.clip(rgb, 1e-8, None) / colour.UNPIGMENTED)
+        want = nnls(A, b)[0]
+        on_axis += int((want == 0).any())
+        assert colour.to_melanin(rgb) == pytest.approx(tuple(want), abs=1e-9)
+    assert on_axis > 50
+
+
 def test_library_package(model, tmp_path):
     subset = tuple(styles.BY_NAME[n] for n in ("bald", "short", "ponytail"))
     path = library.build(model, ict_dir(), tmp_path / "hair", subset, resolution=64)
