@@ -79,6 +79,8 @@ optimize:
   identity_every: 30       # identity-network gradient refreshed every k steps, reused between
   refine:                  # after Adam: robust Gauss-Newton of identity + rigid to the fused depth
     iterations: 10         # 0 switches it off
+    coarse_iterations: 3   # steps before those on every coarse_stride-th depth sample (cheaper; 0: off)
+    coarse_stride: 4
     feature_weight: 3.0    # nose, mouth and eye regions count this much
     terrace_blur: true     # terraced (Portrait) depth: its blur and terraces forward-modelled (false: off)
     hair_bound_mm: 15.0    # within this of facial hair the depth only bounds the skin from outside (0: off)

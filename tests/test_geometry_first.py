@@ -84,8 +84,12 @@ def test_sparse_normal_equations_match_the_dense_jacobian():
     dense = sum(bary[:, j:j + 1] * np.einsum("md,mdk->mk", normals, Bf.reshape(n, 3, k)[corners[:, j]]) for j in range(3))
     assert np.allclose(J[:, :k], dense)
     A_, b_ = np.zeros((k + p, k + p)), np.zeros(k + p)
-    SF._accumulate(A_, b_, Bf, S, P, w, r)
+    SF._accumulate(A_, b_, Bf, [(S, P, w, r)])
     assert np.allclose(A_, J.T @ (J * w[:, None])) and np.allclose(b_, J.T @ (w * r))
+    # two pair sets sharing the basis products: the sum of their normal equations
+    A2, b2 = np.zeros_like(A_), np.zeros_like(b_)
+    SF._accumulate(A2, b2, Bf, [(S[:200], P[:200], w[:200], r[:200]), (S[200:], P[200:], w[200:], r[200:])])
+    assert np.allclose(A2, A_) and np.allclose(b2, b_)
 
 
 @pytest.fixture(scope="module")

@@ -385,6 +385,26 @@ def test_depth_refine_recovers_shape_and_pose_from_the_depth(ict_model, scene):
     assert np.allclose(rel, rel0, atol=1e-9)
 
 
+def test_depth_refine_coarse_iterations_reach_the_same_fit(ict_model, scene):
+    """Three Gauss-Newton steps on every 4th depth sample first (``coarse_iterations``), then
+    all samples: the fit ends where the all-sample fit does (achieved 0.014 mm apart; errors
+    0.157 / 0.165 mm against the truth)."""
+    from hifihead.fitting import depth_refine
+    root, c_true, poses = scene
+    vdoc = json.loads((root / "views" / "views.json").read_text())
+    idoc = json.loads((root / "init" / "fit-init.json").read_text())
+    T0 = np.stack([np.asarray(p["model_to_camera"]).reshape(4, 4) for p in idoc["poses"]])
+    K = len(c_true)
+    groups = ("front", "left", "right")
+    fits = [depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K),
+                                S.Refine(views_move=True, coarse_iterations=ci, coarse_stride=4)) for ci in (0, 3)]
+    err = [max(face_error_mm(ict_model, f.identity, f.poses[b], c_true, poses[g]) for b, g in enumerate(groups))
+           for f in fits]
+    apart = max(face_error_mm(ict_model, fits[1].identity, fits[1].poses[b], fits[0].identity, fits[0].poses[b])
+                for b in range(len(groups)))
+    assert err[1] < 1.1 * err[0] + 0.02 and apart < 0.04, (err, apart)
+
+
 def test_depth_refine_moves_misaligned_views(ict_model, scene):
     """With fit-init's independently perturbed poses (1 deg, 2 mm each) the views' depth does
     not line up; views_move gives each non-front view its own rigid correction and recovers."""

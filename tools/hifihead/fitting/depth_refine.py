@@ -150,8 +150,10 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     robust = s.outlier_k > 0 and noise_mm is not None and np.isfinite(noise_mm)
     order = [front] + [b for b in range(len(views)) if b != front]
 
-    def solve(c0: np.ndarray, P: np.ndarray, offsets: list | None, terraced: list[bool] | None = None):
-        """One Gauss-Newton fit from coefficients c0 and poses P: (fit, new poses, the views' depth
+    def solve(c0: np.ndarray, P: np.ndarray, offsets: list | None, terraced: list[bool] | None = None,
+              coarse: bool = False):
+        """One Gauss-Newton fit from coefficients c0 and poses P, with ``s.coarse_iterations``
+        first when ``coarse`` (a start far from the fit): (fit, new poses, the views' depth
         motions in the front frame (B, 4, 4), counts, samples)."""
         placed = rigid.apply(P[front], mu + np.tensordot(c0, basis, axes=1))
         to_front = [P[front] @ np.linalg.inv(T) for T in P]
@@ -162,7 +164,8 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
                      max_distance=s.max_distance_mm * 1e-3, l1_delta_m=s.l1_delta_mm * 1e-3,
                      reverse_weight=s.reverse_weight, vertex_weight=vw, tol=s.tolerance, move_groups=s.views_move,
                      outlier_scale=noise_mm * 1e-3 if robust else None, outlier_k=s.outlier_k,
-                     outer_bound=None if outer_bound is None else outer_bound[region])
+                     outer_bound=None if outer_bound is None else outer_bound[region],
+                     coarse_iterations=s.coarse_iterations if coarse else 0, coarse_stride=s.coarse_stride)
         # view b's depth now sits at D_b to_front_b in the front frame: model -> view b follows
         Dv = res.corrections[np.argsort(order)]                       # per view, in the views' order
         new = np.stack([np.linalg.inv(Dv[b] @ tf) @ res.transform for b, tf in enumerate(to_front)])
@@ -170,7 +173,7 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
 
     terraced = s.terrace_blur and steps_mm is not None and any(q > 0 for q in steps_mm)
     along = [q > 0 and s.terrace_model_normals for q in steps_mm] if terraced else None
-    res, new_poses, Dv, counts, samples = solve(start, poses, None, along)
+    res, new_poses, Dv, counts, samples = solve(start, poses, None, along, coarse=True)   # the passes start at a fit
     terraces = None
     iterations = [res.iterations]
     if terraced and s.terrace_blur_passes > 0:

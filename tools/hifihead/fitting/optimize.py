@@ -998,14 +998,14 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             for i in range(rounds):
                 if out[3] is not None:
                     e = np.broadcast_to(out[3], e.shape)
-                r = refine_once(out[0], out[1], e, views_move)
+                r = refine_once(out[0], out[1], e, views_move, coarse=i == 0)   # later rounds start at a fit
                 if r[2] is None:        # this round could not run: keep the last that did
                     break
                 out = r
                 out[2]["rounds"] = i + 1
             return out
 
-        def refine_once(c, T, e, views_move=None):
+        def refine_once(c, T, e, views_move=None, coarse=True):
             exclude = bound = None
             if any(v.hair_zone is not None for v in views):
                 X = model.shape(c)
@@ -1016,7 +1016,8 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
                     bound = near_hair(rs.hair_bound_mm * 1e-3)
             try:
                 r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c,
-                                        rs if views_move is None else dataclasses.replace(rs, views_move=views_move),
+                                        dataclasses.replace(rs, views_move=rs.views_move if views_move is None else views_move,
+                                                            coarse_iterations=rs.coarse_iterations if coarse else 0),
                                         drop=[v.hair_mask_depth for v in views], exclude=exclude,
                                         noise_mm=q if exclude is not None else None,   # outliers: hair
                                         outer_bound=bound,

@@ -38,6 +38,9 @@ class Refine:
                                          # fixed): for views Adam left misaligned; neutral on the
                                          # evaluation captures (mean after ICP +0.001 / +0.005 / -0.005 mm)
     tolerance: float = 0.003             # stop when the mean depth residual changes less (relative)
+    coarse_iterations: int = 3           # steps before those on every coarse_stride-th depth sample only
+    coarse_stride: int = 4               # (weighted that much more): the first steps from fit-init move the
+                                         # face millimetres; same fit, -1.2 CPU s on the demo (0 or 1: off)
     feature_weight: float = 3.0          # nose, mouth and eye regions count this much (1 = uniform)
     l1_delta_mm: float = 0.5             # IRLS towards L1 beyond this residual
     reverse_weight: float = 0.25         # model -> depth pairs relative to depth -> model
@@ -283,9 +286,11 @@ def make(config: dict | None = None, overrides: dict | None = None) -> Settings:
     r = s.refine
     if r.iterations < 0 or r.tolerance < 0 or r.feature_weight <= 0 or r.l1_delta_mm <= 0 or r.reverse_weight < 0 or r.sigma_mm < 0 \
             or r.voxel_mm <= 0 or r.max_distance_mm <= 0 or r.crop_mm <= 0 or r.outlier_k < 0 or r.hair_margin_mm < 0 \
-            or r.hair_bound_mm < 0 or r.hair_rounds < 1 or r.expression_sigma_mm <= 0 or s.facial_hair_margin < 0:
+            or r.hair_bound_mm < 0 or r.hair_rounds < 1 or r.expression_sigma_mm <= 0 or s.facial_hair_margin < 0 \
+            or r.coarse_iterations < 0 or r.coarse_stride < 1:
         raise ValueError("refine: iterations, tolerance, reverse_weight, sigma_mm, outlier_k, hair_margin_mm, "
-                         "hair_bound_mm >= 0; hair_rounds >= 1; the other values > 0; facial_hair_margin >= 0")
+                         "hair_bound_mm, coarse_iterations >= 0; hair_rounds, coarse_stride >= 1; the other values > 0; "
+                         "facial_hair_margin >= 0")
     vr = s.vertex_refine
     if vr.iterations < 1 or vr.smooth < 0 or vr.ridge < 0 or vr.l1_delta_mm <= 0 or vr.reverse_weight < 0 \
             or vr.voxel_mm <= 0 or vr.max_distance_mm <= 0 or vr.crop_mm <= 0 or vr.pose_ridge <= 0:

@@ -94,24 +94,32 @@ def _normal_rows(corners: np.ndarray, bary: np.ndarray, normals: np.ndarray, n: 
     return sparse.csr_matrix((vals, cols, np.arange(0, 3 * j * m + 1, 3 * j, dtype=np.int32)), shape=(m, 3 * n))
 
 
-def _accumulate(A: np.ndarray, b: np.ndarray, Bf: np.ndarray, S: sparse.csr_matrix, P: np.ndarray,
-                w: np.ndarray, r: np.ndarray) -> None:
-    """A += J^T diag(w) J and b += J^T (w r) for the Jacobian J = [S Bf, P] of m pairs: S (m, 3n)
-    from ``_normal_rows``, Bf (3n, K) the basis (row 3v + d: vertex v, axis d), P (m, p) the
-    pose columns. The coefficient block is Bf^T (S^T W S) Bf: S^T W S is a sparse (3n, 3n)
-    matrix over neighbouring vertices, so the m x K Jacobian is never formed (the dense m x K^2
-    product took ~4x longer, in float32)."""
+def _accumulate(A: np.ndarray, b: np.ndarray, Bf: np.ndarray,
+                sets: list[tuple[sparse.csr_matrix, np.ndarray, np.ndarray, np.ndarray]]) -> None:
+    """A += J^T diag(w) J and b += J^T (w r) over pair sets (S, P, w, r), each of m pairs with
+    the Jacobian J = [S Bf, P]: S (m, 3n) from ``_normal_rows``, Bf (3n, K) the basis (row
+    3v + d: vertex v, axis d), P (m, p) the pose columns. The coefficient block is
+    Bf^T (sum S^T W S) Bf: S^T W S is a sparse (3n, 3n) matrix over neighbouring vertices, so
+    the m x K Jacobian is never formed (the dense m x K^2 product took ~4x longer, in float32),
+    and the sets share one product with the dense basis (each (3n, K) product costs as much as
+    a set of 130k pairs' sparse work)."""
     k = Bf.shape[1]
-    if S.shape[0] == 0:
+    sets = [x for x in sets if x[0].shape[0]]
+    if not sets:
         return
-    Sw = sparse.csr_matrix((S.data * np.repeat(w, np.diff(S.indptr)), S.indices, S.indptr), shape=S.shape).T
-    A[:k, :k] += Bf.T @ ((Sw @ S) @ Bf)
-    cross = Bf.T @ (Sw @ P)
+    M = SwP = Swr = None
+    for S, P, w, r in sets:
+        Sw = sparse.csr_matrix((S.data * np.repeat(w, np.diff(S.indptr)), S.indices, S.indptr), shape=S.shape).T
+        M = Sw @ S if M is None else M + Sw @ S
+        SwP = Sw @ P if SwP is None else SwP + Sw @ P
+        Swr = Sw @ r if Swr is None else Swr + Sw @ r
+        A[k:, k:] += P.T @ (P * w[:, None])
+        b[k:] += P.T @ (w * r)
+    A[:k, :k] += Bf.T @ (M @ Bf)
+    cross = Bf.T @ SwP
     A[:k, k:] += cross
     A[k:, :k] += cross.T
-    A[k:, k:] += P.T @ (P * w[:, None])
-    b[:k] += Bf.T @ (Sw @ r)
-    b[k:] += P.T @ (w * r)
+    b[:k] += Bf.T @ Swr
 
 
 def _closest_over_groups(surfaces: list[Surface | None], D: np.ndarray, Y: np.ndarray):
@@ -142,7 +150,7 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         prior: np.ndarray | None = None, max_distance: float = 0.01, l1_delta_m: float = 1e-4,
         reverse_weight: float = 0.25, vertex_weight: np.ndarray | None = None, tol: float = 1e-3,
         move_groups: bool = False, outlier_scale: float | None = None, outlier_k: float = 3.0,
-        outer_bound: np.ndarray | None = None) -> SurfaceFit:
+        outer_bound: np.ndarray | None = None, coarse_iterations: int = 0, coarse_stride: int = 1) -> SurfaceFit:
     """Fit ``mean + c . basis`` (model frame), placed by ``transform``, to ``target``.
 
     mean: (n, 3) model-region vertices; basis: (K, n, 3); triangles: (F, 3) into the region;
@@ -157,6 +165,11 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     while the model lies outside the target, along the model's outward normal. Stops when the
     mean data -> model residual changes by less than ``tol`` (relative) or after ``iterations``
     (with ``outer_bound``: after ``iterations``; that mean settles before the bounded region does).
+    Before those, ``coarse_iterations`` steps pair only every ``coarse_stride``-th target sample
+    (weighted ``coarse_stride`` x), at that fraction of the cost: the first steps move the model
+    by millimetres, far more than the sparser sampling changes them; the stop test compares
+    the all-sample iterations only (none with ``outer_bound``: those fits have no stop test to
+    save iterations by).
     """
     B = np.asarray(basis, np.float64)
     Bf = np.ascontiguousarray(B.transpose(1, 2, 0)).reshape(-1, B.shape[0])   # (3n, K), row 3v + d
@@ -170,10 +183,14 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     prior_w = np.broadcast_to(np.asarray(sigma_m, np.float64) ** 2, (k,))
     vw = None if vertex_weight is None else np.asarray(vertex_weight, np.float64)
     ob = None if outer_bound is None else np.asarray(outer_bound, bool)
-    G0, Gn0 = np.asarray(target.points, np.float64), np.asarray(target.normals, np.float64)
+    G0f, Gn0f = np.asarray(target.points, np.float64), np.asarray(target.normals, np.float64)
     ng = len(target.surfaces)
-    grp = np.zeros(len(G0), np.int64) if target.group is None else np.asarray(target.group, np.int64)
-    sw = np.ones(len(G0)) if target.weights is None else np.asarray(target.weights, np.float64)
+    grpf = np.zeros(len(G0f), np.int64) if target.group is None else np.asarray(target.group, np.int64)
+    swf = np.ones(len(G0f)) if target.weights is None else np.asarray(target.weights, np.float64)
+    mnf = None if target.model_normal is None else np.asarray(target.model_normal, bool)
+    # coarse steps first; not with outer_bound, whose fits run all ``iterations`` (no stop test)
+    nc = coarse_iterations if coarse_stride > 1 and ob is None else 0
+    coarse = (np.arange(0, len(G0f), coarse_stride), float(coarse_stride))
     D = np.tile(np.eye(4), (ng, 1, 1))                                 # data group corrections
     free = ng - 1 if move_groups else 0                                 # groups 1.. move
     npar = k + 6 + 6 * free
@@ -181,7 +198,10 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     history: list[float] = []
     it = -1
     keep = keep2 = np.zeros(0, bool)
-    for it in range(iterations):
+    for it in range(nc + iterations):
+        sel, scale = coarse if it < nc else (slice(None), 1.0)
+        G0, Gn0, grp, sw = G0f[sel], Gn0f[sel], grpf[sel], swf[sel] * scale
+        model_normal = None if mnf is None else mnf[sel]
         X = mu + np.tensordot(c, B, axes=1)
         R, t = T[:3, :3], T[:3, 3]
         Y = X @ R.T + t
@@ -207,8 +227,8 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         tri = tris[c2.triangle[keep2]]                                  # (m, 3)
         bary = c2.bary[keep2]
         n2 = Gn[keep2] * np.sign((Gn[keep2] * c2.normal[keep2]).sum(axis=1, keepdims=True) + 1e-12)
-        if target.model_normal is not None:
-            n2 = np.where(target.model_normal[keep2, None], c2.normal[keep2], n2)
+        if model_normal is not None:
+            n2 = np.where(model_normal[keep2, None], c2.normal[keep2], n2)
         P = np.einsum("mj,mjd->md", bary, Y[tri])
         Gk, g2 = G[keep2], grp[keep2]
         S2 = _normal_rows(tri, bary, n2 @ R, nv)
@@ -240,8 +260,7 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
             w1 *= vw[keep]
             w2 *= np.einsum("mj,mj->m", bary, vw[tri])
         A, b = np.zeros((npar, npar)), np.zeros(npar)
-        _accumulate(A, b, Bf, S1, P1, w1, r1)
-        _accumulate(A, b, Bf, S2, P2, w2, r2)
+        _accumulate(A, b, Bf, [(S1, P1, w1, r1), (S2, P2, w2, r2)])
         A[:k, :k] += np.diag(prior_w)
         b[:k] -= prior_w * (c - c0)
         A += 1e-12 * np.eye(len(A))
@@ -250,7 +269,7 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         T = _twist(d[k:k + 6], o) @ T
         for g in range(1, free + 1):
             D[g] = _twist(d[k + 6 * g:k + 6 * g + 6], o) @ D[g]
-        if ob is None and len(history) >= 3 and abs(history[-2] - history[-1]) < tol * history[-1]:
+        if ob is None and len(history) >= 3 and it > nc and abs(history[-2] - history[-1]) < tol * history[-1]:
             break
     return SurfaceFit(c, T, it + 1, history, {"model_to_data": int(keep.sum()), "data_to_model": int(keep2.sum())},
                       D)
