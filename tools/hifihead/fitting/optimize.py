@@ -1014,10 +1014,10 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
                 exclude = near_hair(rs.hair_margin_mm * 1e-3)
                 if rs.hair_bound_mm > 0:
                     bound = near_hair(rs.hair_bound_mm * 1e-3)
+            call = dataclasses.replace(rs, views_move=rs.views_move if views_move is None else views_move,
+                                       coarse_iterations=rs.coarse_iterations if coarse else 0)
             try:
-                r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c,
-                                        dataclasses.replace(rs, views_move=rs.views_move if views_move is None else views_move,
-                                                            coarse_iterations=rs.coarse_iterations if coarse else 0),
+                r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c, call,
                                         drop=[v.hair_mask_depth for v in views], exclude=exclude,
                                         noise_mm=q if exclude is not None else None,   # outliers: hair
                                         outer_bound=bound,

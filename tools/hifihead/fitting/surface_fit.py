@@ -64,7 +64,7 @@ class SurfaceFit:
     coefficients: np.ndarray      # (K,)
     transform: np.ndarray         # (4, 4) model -> target frame
     iterations: int
-    history_mm: list[float] = field(default_factory=list)   # mean |data -> model| per iteration
+    history_mm: list[float] = field(default_factory=list)   # mean |data -> model| per iteration (of its samples)
     pairs: dict = field(default_factory=dict)
     corrections: np.ndarray | None = None   # (G, 4, 4) rigid motion of each data group (group 0: identity)
 
