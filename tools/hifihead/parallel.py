@@ -68,3 +68,27 @@ def one_blas_thread():
     except ImportError:
         return contextlib.nullcontext()
     return threadpool_limits(limits=1, user_api="blas")
+
+
+@contextlib.contextmanager
+def one_thread_per_library():
+    """Context: OpenBLAS (``one_blas_thread``), OpenCV and OpenImageIO / OpenEXR each on one
+    thread (decoding and filtering in the calling thread), restored on exit. For stages that
+    spread frames over their own workers: the libraries' pools only add threads that spin
+    against those workers on a loaded 2-core machine (select-frames: BLAS threads ~1.2 CPU s
+    of busy-waiting in its 6x6 ICP solves; OpenCV's and OpenEXR's ~0.5 s; the same bytes).
+    Processes forked inside inherit OpenCV's setting."""
+    import cv2
+    import OpenImageIO as oiio
+    saved_cv = cv2.getNumThreads()
+    saved_oiio = {k: oiio.get_int_attribute(k) for k in ("threads", "exr_threads")}
+    cv2.setNumThreads(1)
+    oiio.attribute("threads", 1)
+    oiio.attribute("exr_threads", -1)       # -1: no OpenEXR pool, decode in the caller
+    try:
+        with one_blas_thread():
+            yield
+    finally:
+        cv2.setNumThreads(saved_cv)
+        for k, v in saved_oiio.items():
+            oiio.attribute(k, v)

@@ -103,5 +103,14 @@ def rotate_image(img: np.ndarray, degrees_cw: int) -> np.ndarray:
     d = degrees_cw % 360
     if d % 90:
         raise ValueError(f"rotation must be a multiple of 90 degrees, got {degrees_cw}")
+    if d == 0:
+        return np.ascontiguousarray(img)
+    if img.dtype in _CV_ROTATABLE and (img.ndim == 2 or (img.ndim == 3 and 1 < img.shape[2] <= 4)):
+        import cv2      # the same pixels as np.rot90, ~10x less CPU (a blocked transpose)
+        return cv2.rotate(np.ascontiguousarray(img), _CV_ROTATE[d])
     # np.rot90 turns counter-clockwise for positive k
     return np.ascontiguousarray(np.rot90(img, k=-(d // 90)))
+
+
+_CV_ROTATABLE = tuple(np.dtype(t) for t in (np.uint8, np.int8, np.uint16, np.int16, np.int32, np.float32, np.float64))
+_CV_ROTATE = {90: 0, 180: 1, 270: 2}    # cv2.ROTATE_90_CLOCKWISE, ROTATE_180, ROTATE_90_COUNTERCLOCKWISE

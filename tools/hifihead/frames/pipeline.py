@@ -16,6 +16,7 @@ from ..capture.camera import rotate_image
 from ..capture.folder import Capture
 from ..errors import InputError
 from ..model import package
+from ..parallel import one_thread_per_library, process_pool
 from ..progress import progress
 from ..synth.trajectory import angles_from_rotation
 from . import landmarks as L
@@ -90,7 +91,6 @@ def detect_all(cap: Capture, settings: Settings, landmarks_file: Path | None, vi
             _W["det"].close()
             _W.clear()
         return res, scheme, info
-    from ..parallel import process_pool
     bounds = np.linspace(0, n, workers + 1).round().astype(int)
     chunks = [list(range(bounds[k], bounds[k + 1])) for k in range(workers)]
     if not video:  # stills: interleave so that work is even
@@ -114,7 +114,12 @@ def run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings | None
         landmarks_file: Path | None = None, workers: int | None = None) -> Outcome:
     """Run frame selection on a capture folder and write the views folder ``out`` atomically.
     Raises InputError (nothing written) when no face or no usable front frame exists."""
-    settings = settings or Settings()
+    with one_thread_per_library():      # frames are spread over our own workers and threads
+        return _run(capture_dir, out, model_dir, settings or Settings(), landmarks_file, workers)
+
+
+def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, landmarks_file: Path | None,
+         workers: int | None) -> Outcome:
     timings: dict[str, float] = {}
     t_start = time.perf_counter()
     cap = Capture(capture_dir)
