@@ -316,6 +316,29 @@ def test_depth_preprocessing_never_crosses_the_silhouette():
     assert remove_flying_pixels(np.zeros((4, 4), np.float32), 0.02).max() == 0
 
 
+def test_depth_preprocessing_of_a_box_equals_the_whole_maps():
+    """``preprocess_box`` / ``lift_raw`` (candidates preprocess only their landmarks' box) give
+    the whole map's bytes: every step is local, and OpenCV's float bilateral filter does not
+    depend on the crop's value range (a crop without the map's far wall or its holes)."""
+    from hifihead.capture.camera import Intrinsics
+    from hifihead.frames.depth import lift, lift_raw, preprocess_box
+    rng = np.random.default_rng(3)
+    s = Depth()
+    yy, xx = np.mgrid[:120, :100]
+    d = (0.45 + 0.03 * np.cos(xx / 9.0) * np.sin(yy / 13.0) + rng.normal(0, 0.002, (120, 100))).astype(np.float32)
+    d[(xx - 50) ** 2 / 40 ** 2 + (yy - 60) ** 2 / 55 ** 2 > 1] = 0         # the silhouette
+    d[rng.random(d.shape) < 0.03] = 0                                       # holes, some filled
+    d[:8, :30] = 0.95                                                       # a far wall in range
+    d[60, 20:24] = 0.49                                                     # flying pixels
+    whole = preprocess(d, s)
+    for box in [(30, 40, 70, 90), (0, 0, 25, 20), (85, 100, 100, 120), (48, 58, 52, 62)]:
+        part, (x0, y0) = preprocess_box(d, s, box)
+        assert np.array_equal(part, whole[y0:y0 + part.shape[0], x0:x0 + part.shape[1]]), box
+    K = Intrinsics(100, 120, 110.0, 110.0, 49.5, 59.5)
+    pts = np.stack([rng.uniform(-5, 105, 300), rng.uniform(-5, 125, 300)], axis=1)   # some outside
+    assert np.array_equal(lift_raw(pts, d, s, K, K), lift(pts, whole, K, K), equal_nan=True)
+
+
 def test_ransac_rejects_outliers():
     rng = np.random.default_rng(0)
     src = rng.normal(0, 0.05, (80, 3))

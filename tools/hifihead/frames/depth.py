@@ -131,6 +131,28 @@ def preprocess(depth: np.ndarray, s: Depth) -> np.ndarray:
     return d
 
 
+# how far a preprocessed pixel looks: flying pixels 2 passes x 1 px, hole filling 2 x the fill
+# radius (the four-side reach, then the window's mean), the bilateral filter its radius
+def _reach_px(s: Depth) -> int:
+    return 2 + 2 * max(s.fill_radius_px, 0) + max(s.bilateral_diameter, 0) // 2
+
+
+def preprocess_box(depth: np.ndarray, s: Depth, box: tuple[int, int, int, int]) -> tuple[np.ndarray, tuple[int, int]]:
+    """``preprocess`` of the pixels inside ``box`` (x0, y0, x1, y1, exclusive ends) only: the
+    map cropped to the box grown by every step's reach, preprocessed, and cut back to the box.
+    Returns the box's depth (y1 - y0, x1 - x0) and its top-left corner (x0, y0) after clipping
+    to the map. Equal to ``preprocess(depth, s)[y0:y1, x0:x1]``: every step is local (the global
+    short cuts only skip work that would change nothing) and OpenCV's float bilateral filter
+    does not depend on the image's value range (tests/test_select_frames.py checks both)."""
+    h, w = depth.shape
+    x0, y0 = max(0, int(box[0])), max(0, int(box[1]))
+    x1, y1 = min(w, int(box[2])), min(h, int(box[3]))
+    m = _reach_px(s) + 2
+    a, b = max(0, x0 - m), max(0, y0 - m)
+    d = preprocess(depth[b:min(h, y1 + m), a:min(w, x1 + m)], s)
+    return d[y0 - b:y1 - b, x0 - a:x1 - a], (x0, y0)
+
+
 def filter_blur_px(s: Depth) -> float:
     """Gaussian sigma (depth pixels) with the second moment of ``preprocess``'s bilateral filter
     on skin (depth steps far below its range sigma, so only the spatial kernel acts): OpenCV's
@@ -145,6 +167,29 @@ def filter_blur_px(s: Depth) -> float:
     return float(np.sqrt((w * x ** 2).sum() / w.sum()))
 
 
+def lift_raw(points: np.ndarray, depth: np.ndarray, s: Depth, depth_K: Intrinsics,
+             color_K: Intrinsics) -> np.ndarray:
+    """``lift(points, preprocess(depth, s), depth_K, color_K)`` for a registered, not yet
+    preprocessed map: only the box of the pixels ``lift`` reads is preprocessed (a face is a
+    tenth of the map; ``preprocess_box``)."""
+    u, v = _depth_pixels(points, depth_K, color_K)
+    h, w = depth.shape
+    u, v = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
+    part, (x0, y0) = preprocess_box(depth, s, (u.min() - 1, v.min() - 1, u.max() + 2, v.max() + 2))
+    full = np.zeros(depth.shape, np.float32)
+    full[y0:y0 + part.shape[0], x0:x0 + part.shape[1]] = part
+    return lift(points, full, depth_K, color_K)
+
+
+def _depth_pixels(points: np.ndarray, depth_K: Intrinsics, color_K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """The depth-grid pixels (u, v) (N,) int of colour-image points (N, 2)."""
+    pts = np.asarray(points, np.float64)
+    sx, sy = depth_K.width / color_K.width, depth_K.height / color_K.height
+    u = np.round((pts[:, 0] + 0.5) * sx - 0.5).astype(np.int64)
+    v = np.round((pts[:, 1] + 0.5) * sy - 0.5).astype(np.int64)
+    return u, v
+
+
 def lift(points: np.ndarray, depth: np.ndarray, depth_K: Intrinsics, color_K: Intrinsics,
          max_spread_m: float = 0.01) -> np.ndarray:
     """3D points (N, 3) in the colour camera frame (metres) of colour-image points (N, 2),
@@ -152,9 +197,7 @@ def lift(points: np.ndarray, depth: np.ndarray, depth_K: Intrinsics, color_K: In
     depth. The depth at a point is the median of the valid depths of its 3x3 neighbourhood,
     rejected when they spread more than ``max_spread_m`` (a depth edge)."""
     pts = np.asarray(points, np.float64)
-    sx, sy = depth_K.width / color_K.width, depth_K.height / color_K.height
-    u = np.round((pts[:, 0] + 0.5) * sx - 0.5).astype(np.int64)
-    v = np.round((pts[:, 1] + 0.5) * sy - 0.5).astype(np.int64)
+    u, v = _depth_pixels(pts, depth_K, color_K)
     h, w = depth.shape
     du, dv = np.meshgrid([-1, 0, 1], [-1, 0, 1])
     uu = np.clip(u[:, None] + du.ravel()[None], 0, w - 1)

@@ -21,7 +21,7 @@ from ..progress import progress
 from ..synth.trajectory import angles_from_rotation
 from . import landmarks as L
 from . import report
-from .depth import lift, preprocess, register_to_color
+from .depth import lift, lift_raw, preprocess, register_to_color
 from .fusion import fuse_view
 from .screening import FrameInfo, rough_poses, screen
 from ..geometry import vertex_normals
@@ -164,15 +164,18 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
         d, dK = register_to_color(cap.depth(i), cap.depth_intrinsics(i), cap.color_intrinsics(i), rot, d2c)
         return preprocess(d, depth_settings), dK
 
-    def clean_depth(f: FrameInfo):
-        return f, *frame_depth(f.index)
+    def lifted(f: FrameInfo):
+        # a candidate needs only its landmarks' depth; the whole map only once it is chosen
+        d, dK = register_to_color(cap.depth(f.index), cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index),
+                                  rot, d2c)
+        return f, dK, lift_raw(f.landmarks.points, d, settings.depth, dK, color_K[f.index])
 
     kept = [f for f in frames if f.kept]
     # threads: the EXR decode and OpenCV's filters release the GIL (each frame on its own,
     # the same result in any order)
     with ThreadPoolExecutor(max(1, min(2, workers or settings.workers))) as pool:
-        for f, d, dK in progress(pool.map(clean_depth, kept), desc="depth", total=len(kept)):
-            views[f.index] = View(f, color_K[f.index], d, dK, lift(f.landmarks.points, d, dK, color_K[f.index]))
+        for f, dK, points3d in progress(pool.map(lifted, kept), desc="depth", total=len(kept)):
+            views[f.index] = View(f, color_K[f.index], None, dK, points3d)
     timings["depth"] = time.perf_counter() - t
 
     # 4. selection
@@ -182,7 +185,8 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
     unfiltered = replace(settings.depth, bilateral_diameter=0)
     fuse = _Fuser(views, scheme, settings, len(cap) if video else 0, lambda i: frame_depth(i)[0],
                   None if settings.fusion.bilateral else lambda i: frame_depth(i, unfiltered)[0])
-    chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces, fuse)
+    chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces, lambda i: frame_depth(i)[0],
+                             fuse)
     timings["selection"] = time.perf_counter() - t - fuse.seconds
     timings["fusion"] = fuse.seconds
 
@@ -213,7 +217,8 @@ class _Fuser:
             return self.load_unfiltered(i)
         if i in self.original:
             return self.original[i]
-        return self.views[i].depth if i in self.views else self.load(i)
+        v = self.views.get(i)
+        return v.depth if v is not None and v.depth is not None else self.load(i)
 
     def __call__(self, v: View) -> None:
         if self.n_frames == 0 or self.s.frames <= 0 or v.fusion is not None:
@@ -231,7 +236,9 @@ class _Fuser:
 
 
 def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, model, settings: Settings,
-            video: bool, cap: Capture, n_faces: int, fuse=lambda v: None) -> tuple[dict[str, View], dict[str, dict]]:
+            video: bool, cap: Capture, n_faces: int, load_depth, fuse=lambda v: None) -> tuple[dict[str, View], dict[str, dict]]:
+    """The chosen view per group, and per group its counts (and why it is missing). A chosen
+    view gets its whole preprocessed depth map from ``load_depth`` (frame index -> (H, W))."""
     s = settings.selection
     normals = vertex_normals(model.mean, model.triangles)[np.maximum(scheme.vertex, 0)]
     groups: dict[str, dict] = {}
@@ -272,6 +279,7 @@ def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, m
                       s.sharpness_tolerance)
     chosen["front"] = front
     front.frame.extra["selected"] = True
+    front.depth = load_depth(front.frame.index)
     fuse(front)      # before the other groups' rigidity and ICP against it
     for g in settings.groups:
         if g.name == "front":
@@ -314,6 +322,7 @@ def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, m
                                          "no candidate passed screening, blur and rigidity checks")
             continue
         best.frame.extra["selected"] = True
+        best.depth = load_depth(best.frame.index)
         fuse(best)
         if s.icp:
             best.icp["report"] = refine(front, best, scheme, s)

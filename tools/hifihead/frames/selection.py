@@ -65,11 +65,12 @@ def sharpness(image: np.ndarray, box: tuple[float, float, float, float], s: Sele
 @dataclass
 class View:
     """A kept frame with what selection needs: upright colour intrinsics, preprocessed depth
-    registered to colour (with its intrinsics) and the lifted landmarks (N, 3), NaN = none."""
+    registered to colour (with its intrinsics; None until the frame is chosen: a candidate
+    needs only its landmarks' depth) and the lifted landmarks (N, 3), NaN = none."""
 
     frame: FrameInfo
     color_K: Intrinsics
-    depth: np.ndarray
+    depth: np.ndarray | None
     depth_K: Intrinsics
     points3d: np.ndarray
     fit: rigid.RigidFit | None = None
