@@ -225,3 +225,4 @@ select_frames:
   detector: mediapipe
   tracking: true                   # video: MediaPipe tracks between frames
   workers: 2                       # landmark detection processes
+  landmark_stride: 1               # video: landmarks on every n-th frame first, then around the candidates

@@ -171,6 +171,42 @@ def test_video_views_are_upright_and_consistent(video, video_views):
         assert len(v["multipie68"]["points2d"]) == 68
 
 
+def test_landmark_stride_detects_only_around_the_candidates(video, video_views, ict_model_dir, run_cli):
+    """landmark_stride: a coarse pass over every 3rd frame plans, only the frames near each
+    group's candidates get landmarks, and the views are as good (here with 5 candidates a
+    group, so that the 90 frames are long enough to gain)."""
+    cap, truth, tmp = video
+    out = tmp / "stride_views"
+    settings = json.dumps({"landmark_stride": 3, "screening": {"keep_per_group": 5}})
+    res = run_cli("select-frames", cap, "--out", out, "--model", ict_model_dir, "--settings-json", settings)
+    assert res.exit_code == 0, res.output
+    views = artefacts.read_json(out / "views.json", "hifihead.views/1")
+    report = artefacts.read_json(out / "report.json", "hifihead.select-frames-report/1")
+    assert views["groups_found"] == ["front", "left", "right", "up"]
+    skipped = [f for f in report["frames"] if f["status"] == "skipped"]
+    assert report["detector"]["stride"] == 3 and report["detector"]["frames_detected"] == 90 - len(skipped)
+    assert 20 <= len(skipped) <= 60 and all(f["reasons"] == ["skipped"] and not f["face"] for f in skipped)
+    T = _upright_truth(truth)
+    front = views["views"][0]
+    centre = T[front["frame"]][:3, 3]
+    for v in views["views"][1:]:
+        t = next(f for f in truth["frames"] if f["index"] == v["frame"])
+        assert GROUPS[v["group"]].contains(t["yaw_deg"], t["pitch_deg"]) and not t["mouth_open"], v["group"]
+        rot, at_face = _pose_errors(np.array(v["front_to_view"]).reshape(4, 4),
+                                    T[v["frame"]] @ np.linalg.inv(T[front["frame"]]), centre)
+        assert rot < 0.75 and at_face < 0.001, v["group"]    # every frame: <= 0.25 deg, 0.34 mm
+
+
+def test_detection_runs_and_worker_chunks():
+    from hifihead.frames.pipeline import _chunks, _runs
+    assert _runs([0, 1, 2, 5, 6, 9]) == [[0, 1, 2], [5, 6], [9]]
+    # video: the frames in order cut into equal pieces, a cut splitting a run
+    assert _chunks([[0, 1, 2], [5, 6], [9]], 2, True) == [[[0, 1, 2]], [[5, 6], [9]]]
+    assert _chunks([list(range(10))], 2, True) == [[[0, 1, 2, 3, 4]], [[5, 6, 7, 8, 9]]]
+    assert _chunks([[0, 1, 2, 3]], 3, True) == [[[0]], [[1, 2]], [[3]]]
+    assert _chunks([[0, 1, 2], [5]], 2, False) == [[[0], [2]], [[1], [5]]]     # stills: interleaved
+
+
 def test_four_stills(video, ict_model_dir, run_cli):
     """Four stills (front, left, right, up), each its group's only candidate."""
     cap, truth, tmp = video
@@ -317,11 +353,11 @@ def test_depth_preprocessing_never_crosses_the_silhouette():
 
 
 def test_depth_preprocessing_of_a_box_equals_the_whole_maps():
-    """``preprocess_box`` / ``lift_raw`` (candidates preprocess only their landmarks' box) give
+    """``preprocess_box`` / ``preprocess_near`` (candidates preprocess only their landmarks' box) give
     the whole map's bytes: every step is local, and OpenCV's float bilateral filter does not
     depend on the crop's value range (a crop without the map's far wall or its holes)."""
     from hifihead.capture.camera import Intrinsics
-    from hifihead.frames.depth import lift, lift_raw, preprocess_box
+    from hifihead.frames.depth import lift, preprocess_box, preprocess_near
     rng = np.random.default_rng(3)
     s = Depth()
     yy, xx = np.mgrid[:120, :100]
@@ -336,7 +372,7 @@ def test_depth_preprocessing_of_a_box_equals_the_whole_maps():
         assert np.array_equal(part, whole[y0:y0 + part.shape[0], x0:x0 + part.shape[1]]), box
     K = Intrinsics(100, 120, 110.0, 110.0, 49.5, 59.5)
     pts = np.stack([rng.uniform(-5, 105, 300), rng.uniform(-5, 125, 300)], axis=1)   # some outside
-    assert np.array_equal(lift_raw(pts, d, s, K, K), lift(pts, whole, K, K), equal_nan=True)
+    assert np.array_equal(lift(pts, preprocess_near(pts, d, s, K, K), K, K), lift(pts, whole, K, K), equal_nan=True)
 
 
 def test_ransac_rejects_outliers():

@@ -167,18 +167,18 @@ def filter_blur_px(s: Depth) -> float:
     return float(np.sqrt((w * x ** 2).sum() / w.sum()))
 
 
-def lift_raw(points: np.ndarray, depth: np.ndarray, s: Depth, depth_K: Intrinsics,
-             color_K: Intrinsics) -> np.ndarray:
-    """``lift(points, preprocess(depth, s), depth_K, color_K)`` for a registered, not yet
-    preprocessed map: only the box of the pixels ``lift`` reads is preprocessed (a face is a
-    tenth of the map; ``preprocess_box``)."""
+def preprocess_near(points: np.ndarray, depth: np.ndarray, s: Depth, depth_K: Intrinsics,
+                    color_K: Intrinsics) -> np.ndarray:
+    """``preprocess(depth, s)`` where ``lift`` reads the depth of colour-image points (N, 2):
+    only their box is preprocessed (a face is a tenth of the map; ``preprocess_box``), the
+    rest of the (H, W) map is 0. ``lift(points, <this>, ...)`` equals the whole map's."""
     u, v = _depth_pixels(points, depth_K, color_K)
     h, w = depth.shape
     u, v = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
     part, (x0, y0) = preprocess_box(depth, s, (u.min() - 1, v.min() - 1, u.max() + 2, v.max() + 2))
-    full = np.zeros(depth.shape, np.float32)
-    full[y0:y0 + part.shape[0], x0:x0 + part.shape[1]] = part
-    return lift(points, full, depth_K, color_K)
+    out = np.zeros(depth.shape, np.float32)
+    out[y0:y0 + part.shape[0], x0:x0 + part.shape[1]] = part
+    return out
 
 
 def _depth_pixels(points: np.ndarray, depth_K: Intrinsics, color_K: Intrinsics) -> tuple[np.ndarray, np.ndarray]:

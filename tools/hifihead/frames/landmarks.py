@@ -105,6 +105,8 @@ class LandmarkDetector(Protocol):
 
     def detect(self, image: np.ndarray, frame: int) -> Landmarks | None: ...
 
+    def reset(self) -> None: ...          # forget the previous frame (the next one does not follow it)
+
     def close(self) -> None: ...
 
 
@@ -155,6 +157,9 @@ class MediaPipeFaceMesh:
             z = z / s
         return Landmarks(MEDIAPIPE, pts, z=z)
 
+    def reset(self) -> None:
+        self._mesh.reset()
+
     def close(self) -> None:
         self._mesh.close()
 
@@ -186,6 +191,9 @@ class FileLandmarks:
     def detect(self, image: np.ndarray, frame: int) -> Landmarks | None:
         pts = self._frames.get(frame)
         return None if pts is None else Landmarks(self.scheme, pts.copy())
+
+    def reset(self) -> None:
+        pass
 
     def close(self) -> None:
         pass

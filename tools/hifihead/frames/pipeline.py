@@ -21,9 +21,9 @@ from ..progress import progress
 from ..synth.trajectory import angles_from_rotation
 from . import landmarks as L
 from . import report
-from .depth import lift, lift_raw, preprocess, register_to_color
+from .depth import lift, preprocess, preprocess_near, register_to_color
 from .fusion import fuse_view
-from .screening import FrameInfo, rough_poses, screen
+from .screening import FrameInfo, around_candidates, rough_poses, screen
 from ..geometry import vertex_normals
 from .selection import View, refine, rigidity, sharpness
 from .settings import Settings
@@ -43,28 +43,37 @@ _W: dict = {}
 
 def _worker_init(root: str, rotation: int, detector: str, tracking: bool, landmarks_file: str | None,
                  selection) -> None:
-    _W.update(cap=Capture(root), rotation=rotation, selection=selection,
+    _W.update(cap=Capture(root), rotation=rotation, selection=selection, tracking=tracking,
               det=L.make_detector(detector, tracking, Path(landmarks_file) if landmarks_file else None))
 
 
-def _detect_chunk(indices: list[int]) -> list[tuple[int, np.ndarray | None, float, tuple[int, int]]]:
+def _detect_runs(runs: list[list[int]]) -> list[tuple[int, np.ndarray | None, float, tuple[int, int]]]:
+    """Detect each run of frames in order; a tracking detector starts each run afresh unless it
+    is the worker's first (the frames of a run follow each other, runs do not)."""
     cap, rot, det = _W["cap"], _W["rotation"], _W["det"]
     out = []
-    for i in indices:
-        img = rotate_image(cap.color(i), rot)
-        lm = det.detect(img, i)
-        sharp = float("nan")
-        if lm is not None:
-            sharp = sharpness(img, lm.bbox(), _W["selection"])
-        out.append((i, None if lm is None else lm.points, sharp, img.shape[:2]))
+    for run in runs:
+        if _W.get("used") and _W["tracking"]:
+            det.reset()
+        _W["used"] = True
+        for i in run:
+            img = rotate_image(cap.color(i), rot)
+            lm = det.detect(img, i)
+            sharp = float("nan")
+            if lm is not None:
+                sharp = sharpness(img, lm.bbox(), _W["selection"])
+            out.append((i, None if lm is None else lm.points, sharp, img.shape[:2]))
     return out
 
 
 def detect_all(cap: Capture, settings: Settings, landmarks_file: Path | None, video: bool,
-               workers: int) -> tuple[list, str, dict]:
-    """Landmarks (upright pixels or None) and sharpness for every frame; the scheme name and
+               workers: int, more=None) -> tuple[list, str, dict]:
+    """Landmarks (upright pixels or None) and sharpness per detected frame; the scheme name and
     detector info. Video frames are split into contiguous chunks, one per worker, so that a
-    tracking detector sees them in order."""
+    tracking detector sees them in order. With ``settings.landmark_stride`` s > 1 (video,
+    MediaPipe, captures long enough to gain) a coarse pass over every s-th frame plans, and
+    only the frames ``more(coarse results)`` names (``screening.around_candidates``) are
+    detected, run by run; the other frames have no entry."""
     kind = "file" if landmarks_file is not None else settings.detector
     tracking = settings.tracking and video
     n = len(cap)
@@ -86,18 +95,58 @@ def detect_all(cap: Capture, settings: Settings, landmarks_file: Path | None, vi
         try:
             res = []
             for i in progress(range(n), desc="landmarks", total=n):
-                res.extend(_detect_chunk([i]))
+                res.extend(_detect_runs([[i]]))
         finally:
             _W["det"].close()
             _W.clear()
         return res, scheme, info
-    bounds = np.linspace(0, n, workers + 1).round().astype(int)
-    chunks = [list(range(bounds[k], bounds[k + 1])) for k in range(workers)]
-    if not video:  # stills: interleave so that work is even
-        chunks = [list(range(k, n, workers)) for k in range(workers)]
+    stride = settings.landmark_stride if video and more is not None else 1
+    if stride > 1 and len(range(0, n, stride)) + len(settings.groups) * (
+            settings.screening.keep_per_group + 2 * stride) >= n:
+        stride = 1          # a short capture: the two passes would detect about every frame anyway
     with process_pool(workers, _worker_init, args) as pool:
-        res = [r for chunk in pool.map(_detect_chunk, chunks) for r in chunk]
+        def detect(runs: list[list[int]]) -> list:
+            return [r for chunk in pool.map(_detect_runs, _chunks(runs, workers, video)) for r in chunk]
+        if stride == 1:
+            res = detect([list(range(n))])
+        else:
+            # the coarse pass only plans (its tracker jumps stride frames: rougher landmarks)
+            dense = more(detect([list(range(0, n, stride))]))
+            res = detect(_runs(dense))
+            info.update(stride=stride, frames_detected=len(res))
     return sorted(res, key=lambda r: r[0]), scheme, info
+
+
+def _runs(indices: list[int]) -> list[list[int]]:
+    """Sorted frame indices as runs of consecutive frames."""
+    runs: list[list[int]] = []
+    for i in indices:
+        if runs and i == runs[-1][-1] + 1:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    return runs
+
+
+def _chunks(runs: list[list[int]], workers: int, video: bool) -> list[list[list[int]]]:
+    """The runs per worker. Video: the frames in order, cut into ``workers`` contiguous pieces
+    of about equal size (a tracking detector sees its frames in order; a cut splits a run);
+    stills: interleaved, one frame per run (even work)."""
+    flat = [(k, i) for k, run in enumerate(runs) for i in run]
+    if not video:
+        return [[[i] for _, i in flat[w::workers]] for w in range(workers)]
+    bounds = np.linspace(0, len(flat), workers + 1).round().astype(int)
+    out = []
+    for w in range(workers):
+        piece: list[list[int]] = []
+        last = None
+        for k, i in flat[bounds[w]:bounds[w + 1]]:
+            if k != last:
+                piece.append([])
+                last = k
+            piece[-1].append(i)
+        out.append(piece)
+    return out
 
 
 def _mediapipe_version() -> str:
@@ -130,23 +179,25 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
 
     # 1. landmarks
     t = time.perf_counter()
+    color_K = {i: cap.color_intrinsics(i).rotated(rot) for i in range(n)}
+
+    def screened(det: list, scheme_name: str) -> list[FrameInfo]:
+        frames = _frame_infos(det, n, scheme_name, color_K, cap)
+        rough_poses(frames, L.scheme_for(scheme_name, model), color_K)
+        screen(frames, settings, video)
+        return frames
+
+    def more(coarse: list) -> list[int]:     # the coarse pass -> the frames around the candidates
+        return around_candidates(screened(coarse, L.MEDIAPIPE), settings, settings.landmark_stride, n)
+
     det, scheme_name, det_info = detect_all(cap, settings, landmarks_file, video,
-                                            workers if workers is not None else settings.workers)
+                                            workers if workers is not None else settings.workers, more)
     scheme = L.scheme_for(scheme_name, model)
     timings["landmarks"] = time.perf_counter() - t
 
     # 2. screening
     t = time.perf_counter()
-    color_K = {i: cap.color_intrinsics(i).rotated(rot) for i in range(n)}
-    frames = []
-    for i, pts, sharp, shape in det:
-        f = FrameInfo(i, None if pts is None else L.Landmarks(scheme_name, pts), sharpness=sharp)
-        if (shape[1], shape[0]) != (color_K[i].width, color_K[i].height):
-            raise InputError(cap.root / cap.frames[i].color, f"image is {shape[1]}x{shape[0]}, intrinsics say "
-                                                            f"{color_K[i].width}x{color_K[i].height}")
-        frames.append(f)
-    rough_poses(frames, scheme, color_K)
-    screen(frames, settings, video)
+    frames = screened(det, scheme_name)
     timings["screening"] = time.perf_counter() - t
     n_faces = sum(f.landmarks is not None for f in frames)
     if n_faces == 0:
@@ -168,14 +219,14 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
         # a candidate needs only its landmarks' depth; the whole map only once it is chosen
         d, dK = register_to_color(cap.depth(f.index), cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index),
                                   rot, d2c)
-        return f, dK, lift_raw(f.landmarks.points, d, settings.depth, dK, color_K[f.index])
+        return f, dK, preprocess_near(f.landmarks.points, d, settings.depth, dK, color_K[f.index])
 
     kept = [f for f in frames if f.kept]
     # threads: the EXR decode and OpenCV's filters release the GIL (each frame on its own,
     # the same result in any order)
     with ThreadPoolExecutor(max(1, min(2, workers or settings.workers))) as pool:
-        for f, dK, points3d in progress(pool.map(lifted, kept), desc="depth", total=len(kept)):
-            views[f.index] = View(f, color_K[f.index], None, dK, points3d)
+        for f, dK, d in progress(pool.map(lifted, kept), desc="depth", total=len(kept)):
+            views[f.index] = View(f, color_K[f.index], None, dK, lift(f.landmarks.points, d, dK, color_K[f.index]))
     timings["depth"] = time.perf_counter() - t
 
     # 4. selection
@@ -196,6 +247,23 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
     views_json, report_json = report.write(out, cap, model_dir, model, scheme, settings, frames, chosen, groups,
                                            det_info, timings, t_start)
     return Outcome(out, views_json, report_json)
+
+
+def _frame_infos(det: list, n: int, scheme_name: str, color_K: dict, cap: Capture) -> list[FrameInfo]:
+    """A FrameInfo per capture frame from the detections (index, points or None, sharpness,
+    image shape); a frame without a detection was not run (``detected`` False)."""
+    by_index = {r[0]: r for r in det}
+    frames = []
+    for i in range(n):
+        if i not in by_index:
+            frames.append(FrameInfo(i, detected=False))
+            continue
+        _, pts, sharp, shape = by_index[i]
+        if (shape[1], shape[0]) != (color_K[i].width, color_K[i].height):
+            raise InputError(cap.root / cap.frames[i].color, f"image is {shape[1]}x{shape[0]}, intrinsics say "
+                                                            f"{color_K[i].width}x{color_K[i].height}")
+        frames.append(FrameInfo(i, None if pts is None else L.Landmarks(scheme_name, pts), sharpness=sharp))
+    return frames
 
 
 class _Fuser:

@@ -58,8 +58,8 @@ def _r(x: float, nd: int = 4) -> float | None:
 
 
 def _frame_entry(f: FrameInfo, cap: Capture) -> dict[str, Any]:
-    status = ("selected" if f.extra.get("selected") else "rejected" if any(r != "not_kept" for r in f.reasons)
-              else "not_kept" if f.reasons else "candidate")
+    status = ("selected" if f.extra.get("selected") else "skipped" if not f.detected
+              else "rejected" if any(r != "not_kept" for r in f.reasons) else "not_kept" if f.reasons else "candidate")
     e: dict[str, Any] = {"index": f.index, "timestamp": cap.frames[f.index].timestamp, "face": f.landmarks is not None,
                          "status": status, "reasons": list(f.reasons), "group": f.group}
     if f.landmarks is not None:

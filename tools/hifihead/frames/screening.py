@@ -17,7 +17,9 @@ Reasons a frame is dropped (``FrameInfo.reasons``, in the report):
   ``window_margin_deg`` on every side, so that a frame whose rough pose is a few degrees off
   still lies in the window; for stills, see ``_assign_stills``);
 - ``not_kept``: in a group, but not among its ``keep_per_group`` frames nearest the centre
-  (not a defect: the frame is simply not needed).
+  (not a defect: the frame is simply not needed);
+- ``skipped``: (video, ``landmark_stride`` > 1) no landmarks were run on the frame: the coarse
+  pass over every stride-th frame put no candidate near it (``around_candidates``).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ class FrameInfo:
     reasons: list[str] = field(default_factory=list)
     kept: bool = False               # a candidate of its group after screening
     extra: dict = field(default_factory=dict)
+    detected: bool = True            # the landmark detector ran on the frame (landmark_stride)
 
     @property
     def usable(self) -> bool:
@@ -81,7 +84,7 @@ def screen(frames: list[FrameInfo], settings: Settings, video: bool) -> None:
     eye_ref = _eye_reference(faces, s.eye_reference_deg) if relative else {}
     for f in frames:
         if f.landmarks is None:
-            f.reasons.append("no_face")
+            f.reasons.append("no_face" if f.detected else "skipped")
             continue
         f.face_size = f.box_area / med_area if med_area > 0 else float("nan")
         diag = float(np.sqrt(2 * max(f.box_area, 1.0)))
@@ -110,6 +113,22 @@ def screen(frames: list[FrameInfo], settings: Settings, video: bool) -> None:
                 f.reasons.append("not_kept")
             else:
                 f.kept = True
+
+
+def around_candidates(frames: list[FrameInfo], settings: Settings, stride: int, n_frames: int) -> list[int]:
+    """The frames to detect after a coarse pass over every ``stride``-th frame (screened, the
+    others not detected): per group the ``ceil(keep_per_group / stride) + 1`` usable coarse
+    frames nearest its centre, each with the frames nearer to it than to any other coarse
+    frame, so that the group again gets about ``keep_per_group`` candidates near its centre."""
+    per = -(-settings.screening.keep_per_group // stride) + 1
+    out: set[int] = set()
+    for g in settings.groups:
+        members = sorted((f for f in frames if f.group == g.name and not f.reasons),
+                         key=lambda f: g.distance(f.pose.yaw, f.pose.pitch))
+        for f in members[:per]:
+            lo = f.index - stride // 2
+            out.update(range(max(0, lo), min(n_frames, lo + stride)))
+    return sorted(out)
 
 
 def _eye_reference(faces: list[FrameInfo], radius: float) -> dict[int, float]:

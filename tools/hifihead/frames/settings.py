@@ -119,6 +119,7 @@ class Settings:
     detector: str = "mediapipe"
     tracking: bool = True                 # video captures: let MediaPipe track between frames
     workers: int = 2                      # landmark detection processes
+    landmark_stride: int = 1              # video: landmarks first on every n-th frame, then around the candidates
 
     def group(self, name: str) -> Group | None:
         return next((g for g in self.groups if g.name == name), None)
@@ -135,7 +136,7 @@ class Settings:
                     raise InputError(source, "groups must include 'front'")
             elif key in sub:
                 kw[key] = _dataclass(sub[key], value, f"{source}: {key}")
-            elif key in ("detector", "tracking", "workers"):
+            elif key in ("detector", "tracking", "workers", "landmark_stride"):
                 kw[key] = value
             else:
                 raise InputError(source, f"unknown key {key!r}")
