@@ -375,6 +375,24 @@ def test_depth_preprocessing_of_a_box_equals_the_whole_maps():
     assert np.array_equal(lift(pts, preprocess_near(pts, d, s, K, K), K, K), lift(pts, whole, K, K), equal_nan=True)
 
 
+def test_a_candidates_depth_rows_hold_its_box(tmp_path):
+    """Candidates read only the stored depth rows behind their box (``stored_rows`` of the
+    upright region, ``read_exr(rows=)``): the same pixels there, zeros elsewhere."""
+    from hifihead.capture.camera import rotate_image, stored_rows
+    rng = np.random.default_rng(4)
+    a = rng.random((12, 9)).astype(np.float32)
+    artefacts.write_exr(tmp_path / "d.exr", a, compression="rle")
+    for rot in (0, 90, 180, 270):
+        up = rotate_image(a, rot)
+        for _ in range(10):
+            x0, y0 = rng.integers(0, up.shape[1]), rng.integers(0, up.shape[0])
+            x1, y1 = rng.integers(x0 + 1, up.shape[1] + 1), rng.integers(y0 + 1, up.shape[0] + 1)
+            r0, r1 = stored_rows((x0, y0, x1, y1), rot, a.shape)
+            part = artefacts.read_exr(tmp_path / "d.exr", (r0, r1))
+            assert np.array_equal(rotate_image(part, rot)[y0:y1, x0:x1], up[y0:y1, x0:x1]), rot
+            assert not part[:r0].any() and not part[r1:].any()
+
+
 def test_ransac_rejects_outliers():
     rng = np.random.default_rng(0)
     src = rng.normal(0, 0.05, (80, 3))

@@ -442,14 +442,27 @@ def exr_shape(path: str | Path) -> tuple[int, int, int]:
         inp.close()
 
 
-def read_exr(path: str | Path) -> np.ndarray:
-    """Read an EXR as float32: (H, W) for one channel, else (H, W, C)."""
+def read_exr(path: str | Path, rows: tuple[int, int] | None = None) -> np.ndarray:
+    """Read an EXR as float32: (H, W) for one channel, else (H, W, C). ``rows`` (r0, r1): only
+    those scanlines are decoded (a scanline file decodes block by block: RLE one line a block),
+    the others are 0."""
     path = Path(path)
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise InputError(path, f"cannot be read as EXR ({oiio.geterror().strip() or 'missing or corrupt'})")
     try:
-        data = inp.read_image(format=oiio.FLOAT)
+        spec = inp.spec()
+        if rows is None or spec.tile_width:
+            data = inp.read_image(format=oiio.FLOAT)
+        else:
+            r0, r1 = max(0, int(rows[0])), min(spec.height, int(rows[1]))
+            data = np.zeros((spec.height, spec.width, spec.nchannels), np.float32)
+            if r1 > r0:
+                band = inp.read_scanlines(0, 0, spec.y + r0, spec.y + r1, 0, 0, spec.nchannels, oiio.FLOAT)
+                if band is None or not isinstance(band, np.ndarray):
+                    data = None
+                else:
+                    data[r0:r1] = band.reshape(r1 - r0, spec.width, spec.nchannels)
     finally:
         inp.close()
     if data is None or not isinstance(data, np.ndarray):

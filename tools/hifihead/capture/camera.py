@@ -112,5 +112,13 @@ def rotate_image(img: np.ndarray, degrees_cw: int) -> np.ndarray:
     return np.ascontiguousarray(np.rot90(img, k=-(d // 90)))
 
 
+def stored_rows(region: tuple[int, int, int, int], degrees_cw: int, stored_shape: tuple[int, ...]) -> tuple[int, int]:
+    """The rows (r0, r1) of a stored image that hold the pixels (x0, y0, x1, y1) of the image
+    turned ``degrees_cw`` clockwise (``rotate_image``)."""
+    x0, y0, x1, y1 = region
+    h = stored_shape[0]
+    return {0: (y0, y1), 90: (h - x1, h - x0), 180: (h - y1, h - y0), 270: (x0, x1)}[degrees_cw % 360]
+
+
 _CV_ROTATABLE = tuple(np.dtype(t) for t in (np.uint8, np.int8, np.uint16, np.int16, np.int32, np.float32, np.float64))
 _CV_ROTATE = {90: 0, 180: 1, 270: 2}    # cv2.ROTATE_90_CLOCKWISE, ROTATE_180, ROTATE_90_COUNTERCLOCKWISE

@@ -207,6 +207,7 @@ class Capture:
         """RGB uint8 (H, W, 3) as stored."""
         return artefacts.read_image(self.root / self.frames[i].color)
 
-    def depth(self, i: int) -> np.ndarray:
-        """Depth in metres (H, W) float32 as stored, 0 where invalid."""
-        return artefacts.read_exr(self.root / self.frames[i].depth)
+    def depth(self, i: int, rows: tuple[int, int] | None = None) -> np.ndarray:
+        """Depth in metres (H, W) float32 as stored, 0 where invalid; with ``rows`` (r0, r1)
+        only those stored rows are read, the others are 0."""
+        return artefacts.read_exr(self.root / self.frames[i].depth, rows)

@@ -43,10 +43,8 @@ def register_to_color(depth: np.ndarray, depth_K: Intrinsics, color_K: Intrinsic
     clockwise); depth_to_color: optional 4x4 rigid transform between the stored cameras."""
     up = rotate_image(depth, rotation)
     dK = depth_K.rotated(rotation)
-    cK = color_K.rotated(rotation)
-    target = cK.scaled(dK.width, dK.height)
-    same = depth_to_color is None and _close(dK, target)
-    if same:
+    target = color_K.rotated(rotation).scaled(dK.width, dK.height)
+    if registered_by_rotation(depth_K, color_K, rotation, depth_to_color):
         return up.astype(np.float32), target
     # general case: back-project, move, project, z-buffer
     T = np.eye(4) if depth_to_color is None else np.asarray(depth_to_color, np.float64).reshape(4, 4)
@@ -67,6 +65,14 @@ def register_to_color(depth: np.ndarray, depth_K: Intrinsics, color_K: Intrinsic
     np.minimum.at(out, flat, pts[inside, 2])
     out[~np.isfinite(out)] = 0
     return out.reshape(target.height, target.width).astype(np.float32), target
+
+
+def registered_by_rotation(depth_K: Intrinsics, color_K: Intrinsics, rotation: int,
+                           depth_to_color: np.ndarray | None = None) -> bool:
+    """Whether ``register_to_color`` only turns the stored map upright (the same viewpoint and
+    grid as the colour camera's, scaled): each upright pixel is then one stored pixel."""
+    dK = depth_K.rotated(rotation)
+    return depth_to_color is None and _close(dK, color_K.rotated(rotation).scaled(dK.width, dK.height))
 
 
 def _close(a: Intrinsics, b: Intrinsics, tol_px: float = 0.5) -> bool:
@@ -139,18 +145,32 @@ def _reach_px(s: Depth) -> int:
 
 def preprocess_box(depth: np.ndarray, s: Depth, box: tuple[int, int, int, int]) -> tuple[np.ndarray, tuple[int, int]]:
     """``preprocess`` of the pixels inside ``box`` (x0, y0, x1, y1, exclusive ends) only: the
-    map cropped to the box grown by every step's reach, preprocessed, and cut back to the box.
-    Returns the box's depth (y1 - y0, x1 - x0) and its top-left corner (x0, y0) after clipping
-    to the map. Equal to ``preprocess(depth, s)[y0:y1, x0:x1]``: every step is local (the global
-    short cuts only skip work that would change nothing) and OpenCV's float bilateral filter
-    does not depend on the image's value range (tests/test_select_frames.py checks both)."""
+    map cropped to the box grown by every step's reach (``box_reach``), preprocessed, and cut
+    back to the box. Returns the box's depth (y1 - y0, x1 - x0) and its top-left corner
+    (x0, y0) after clipping to the map. Equal to ``preprocess(depth, s)[y0:y1, x0:x1]``: every
+    step is local (the global short cuts only skip work that would change nothing) and
+    OpenCV's float bilateral filter does not depend on the image's value range
+    (tests/test_select_frames.py checks both)."""
     h, w = depth.shape
     x0, y0 = max(0, int(box[0])), max(0, int(box[1]))
     x1, y1 = min(w, int(box[2])), min(h, int(box[3]))
-    m = _reach_px(s) + 2
-    a, b = max(0, x0 - m), max(0, y0 - m)
-    d = preprocess(depth[b:min(h, y1 + m), a:min(w, x1 + m)], s)
+    a, b, a1, b1 = box_reach((x0, y0, x1, y1), depth.shape, s)
+    d = preprocess(depth[b:b1, a:a1], s)
     return d[y0 - b:y1 - b, x0 - a:x1 - a], (x0, y0)
+
+
+def box_reach(box: tuple[int, int, int, int], shape: tuple[int, int], s: Depth) -> tuple[int, int, int, int]:
+    """The pixels (x0, y0, x1, y1) that ``preprocess_box`` of ``box`` reads in a map of ``shape``."""
+    m = _reach_px(s) + 2
+    return max(0, int(box[0]) - m), max(0, int(box[1]) - m), min(shape[1], int(box[2]) + m), min(shape[0], int(box[3]) + m)
+
+
+def landmark_box(points: np.ndarray, shape: tuple[int, int], depth_K: Intrinsics,
+                 color_K: Intrinsics) -> tuple[int, int, int, int]:
+    """The box (x0, y0, x1, y1) of the depth pixels ``lift`` reads for colour-image points (N, 2)."""
+    u, v = _depth_pixels(points, depth_K, color_K)
+    u, v = np.clip(u, 0, shape[1] - 1), np.clip(v, 0, shape[0] - 1)
+    return int(u.min()) - 1, int(v.min()) - 1, int(u.max()) + 2, int(v.max()) + 2
 
 
 def filter_blur_px(s: Depth) -> float:
@@ -171,11 +191,9 @@ def preprocess_near(points: np.ndarray, depth: np.ndarray, s: Depth, depth_K: In
                     color_K: Intrinsics) -> np.ndarray:
     """``preprocess(depth, s)`` where ``lift`` reads the depth of colour-image points (N, 2):
     only their box is preprocessed (a face is a tenth of the map; ``preprocess_box``), the
-    rest of the (H, W) map is 0. ``lift(points, <this>, ...)`` equals the whole map's."""
-    u, v = _depth_pixels(points, depth_K, color_K)
-    h, w = depth.shape
-    u, v = np.clip(u, 0, w - 1), np.clip(v, 0, h - 1)
-    part, (x0, y0) = preprocess_box(depth, s, (u.min() - 1, v.min() - 1, u.max() + 2, v.max() + 2))
+    rest of the (H, W) map is 0. ``lift(points, <this>, ...)`` equals the whole map's; it reads
+    only ``box_reach(landmark_box(...))`` of ``depth``."""
+    part, (x0, y0) = preprocess_box(depth, s, landmark_box(points, depth.shape, depth_K, color_K))
     out = np.zeros(depth.shape, np.float32)
     out[y0:y0 + part.shape[0], x0:x0 + part.shape[1]] = part
     return out

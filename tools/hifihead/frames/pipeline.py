@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..capture.camera import rotate_image
+from ..capture.camera import rotate_image, stored_rows
 from ..capture.folder import Capture
 from ..errors import InputError
 from ..model import package
@@ -21,7 +21,7 @@ from ..progress import progress
 from ..synth.trajectory import angles_from_rotation
 from . import landmarks as L
 from . import report
-from .depth import lift, preprocess, preprocess_near, register_to_color
+from .depth import box_reach, landmark_box, lift, preprocess, preprocess_near, register_to_color, registered_by_rotation
 from .fusion import fuse_view
 from .screening import FrameInfo, around_candidates, rough_poses, screen
 from ..geometry import vertex_normals
@@ -216,10 +216,18 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
         return preprocess(d, depth_settings), dK
 
     def lifted(f: FrameInfo):
-        # a candidate needs only its landmarks' depth; the whole map only once it is chosen
-        d, dK = register_to_color(cap.depth(f.index), cap.depth_intrinsics(f.index), cap.color_intrinsics(f.index),
-                                  rot, d2c)
-        return f, dK, preprocess_near(f.landmarks.points, d, settings.depth, dK, color_K[f.index])
+        # a candidate needs only its landmarks' depth (the rows that hold them, when the
+        # registration is a rotation); the whole map only once it is chosen
+        i = f.index
+        dK, cK = cap.depth_intrinsics(i), cap.color_intrinsics(i)
+        rows = None
+        if registered_by_rotation(dK, cK, rot, d2c):
+            up = dK.rotated(rot)
+            region = box_reach(landmark_box(f.landmarks.points, (up.height, up.width), up, color_K[i]),
+                               (up.height, up.width), settings.depth)
+            rows = stored_rows(region, rot, (dK.height, dK.width))
+        d, dK_up = register_to_color(cap.depth(i, rows), dK, cK, rot, d2c)
+        return f, dK_up, preprocess_near(f.landmarks.points, d, settings.depth, dK_up, color_K[i])
 
     kept = [f for f in frames if f.kept]
     # threads: the EXR decode and OpenCV's filters release the GIL (each frame on its own,
