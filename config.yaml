@@ -225,4 +225,4 @@ select_frames:
   detector: mediapipe
   tracking: true                   # video: MediaPipe tracks between frames
   workers: 2                       # landmark detection processes
-  landmark_stride: 1               # video: landmarks on every n-th frame first, then around the candidates
+  landmark_stride: 3               # video: landmarks on every 3rd frame first, then around the candidates (1: all)

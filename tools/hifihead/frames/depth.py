@@ -162,7 +162,8 @@ def preprocess_box(depth: np.ndarray, s: Depth, box: tuple[int, int, int, int]) 
 def box_reach(box: tuple[int, int, int, int], shape: tuple[int, int], s: Depth) -> tuple[int, int, int, int]:
     """The pixels (x0, y0, x1, y1) that ``preprocess_box`` of ``box`` reads in a map of ``shape``."""
     m = _reach_px(s) + 2
-    return max(0, int(box[0]) - m), max(0, int(box[1]) - m), min(shape[1], int(box[2]) + m), min(shape[0], int(box[3]) + m)
+    x0, y0, x1, y1 = (int(c) for c in box)
+    return max(0, x0 - m), max(0, y0 - m), min(shape[1], x1 + m), min(shape[0], y1 + m)
 
 
 def landmark_box(points: np.ndarray, shape: tuple[int, int], depth_K: Intrinsics,

@@ -312,7 +312,8 @@ class _Fuser:
 
 
 def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, model, settings: Settings,
-            video: bool, cap: Capture, n_faces: int, load_depth, fuse=lambda v: None) -> tuple[dict[str, View], dict[str, dict]]:
+            video: bool, cap: Capture, n_faces: int, load_depth,
+            fuse=lambda v: None) -> tuple[dict[str, View], dict[str, dict]]:
     """The chosen view per group, and per group its counts (and why it is missing). A chosen
     view gets its whole preprocessed depth map from ``load_depth`` (frame index -> (H, W))."""
     s = settings.selection

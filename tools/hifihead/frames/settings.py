@@ -119,7 +119,7 @@ class Settings:
     detector: str = "mediapipe"
     tracking: bool = True                 # video captures: let MediaPipe track between frames
     workers: int = 2                      # landmark detection processes
-    landmark_stride: int = 1              # video: landmarks first on every n-th frame, then around the candidates
+    landmark_stride: int = 3              # video: landmarks on every n-th frame first, then around the candidates; 1: all
 
     def group(self, name: str) -> Group | None:
         return next((g for g in self.groups if g.name == name), None)
