@@ -112,7 +112,7 @@ def detect_all(cap: Capture, settings: Settings, landmarks_file: Path | None, vi
         else:
             # the coarse pass only plans (its tracker jumps stride frames: rougher landmarks)
             dense = more(detect([list(range(0, n, stride))]))
-            res = detect(_runs(dense))
+            res = detect(_runs(dense or list(range(n))))    # no usable coarse frame: every frame
             info.update(stride=stride, frames_detected=len(res))
     return sorted(res, key=lambda r: r[0]), scheme, info
 
