@@ -227,3 +227,4 @@ select_frames:
   detector: mediapipe
   tracking: true                   # video: MediaPipe tracks between frames
   workers: 2                       # landmark detection processes
+  landmark_stride: 3               # video: landmarks on every 3rd frame first, then around the candidates (1: all)

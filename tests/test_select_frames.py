@@ -171,6 +171,42 @@ def test_video_views_are_upright_and_consistent(video, video_views):
         assert len(v["multipie68"]["points2d"]) == 68
 
 
+def test_landmark_stride_detects_only_around_the_candidates(video, video_views, ict_model_dir, run_cli):
+    """landmark_stride: a coarse pass over every 3rd frame plans, only the frames near each
+    group's candidates get landmarks, and the views are as good (here with 5 candidates a
+    group, so that the 90 frames are long enough to gain)."""
+    cap, truth, tmp = video
+    out = tmp / "stride_views"
+    settings = json.dumps({"landmark_stride": 3, "screening": {"keep_per_group": 5}})
+    res = run_cli("select-frames", cap, "--out", out, "--model", ict_model_dir, "--settings-json", settings)
+    assert res.exit_code == 0, res.output
+    views = artefacts.read_json(out / "views.json", "hifihead.views/1")
+    report = artefacts.read_json(out / "report.json", "hifihead.select-frames-report/1")
+    assert views["groups_found"] == ["front", "left", "right", "up"]
+    skipped = [f for f in report["frames"] if f["status"] == "skipped"]
+    assert report["detector"]["stride"] == 3 and report["detector"]["frames_detected"] == 90 - len(skipped)
+    assert 20 <= len(skipped) <= 60 and all(f["reasons"] == ["skipped"] and not f["face"] for f in skipped)
+    T = _upright_truth(truth)
+    front = views["views"][0]
+    centre = T[front["frame"]][:3, 3]
+    for v in views["views"][1:]:
+        t = next(f for f in truth["frames"] if f["index"] == v["frame"])
+        assert GROUPS[v["group"]].contains(t["yaw_deg"], t["pitch_deg"]) and not t["mouth_open"], v["group"]
+        rot, at_face = _pose_errors(np.array(v["front_to_view"]).reshape(4, 4),
+                                    T[v["frame"]] @ np.linalg.inv(T[front["frame"]]), centre)
+        assert rot < 0.75 and at_face < 0.001, v["group"]    # every frame: <= 0.25 deg, 0.34 mm
+
+
+def test_detection_runs_and_worker_chunks():
+    from hifihead.frames.pipeline import _chunks, _runs
+    assert _runs([0, 1, 2, 5, 6, 9]) == [[0, 1, 2], [5, 6], [9]]
+    # video: the frames in order cut into equal pieces, a cut splitting a run
+    assert _chunks([[0, 1, 2], [5, 6], [9]], 2, True) == [[[0, 1, 2]], [[5, 6], [9]]]
+    assert _chunks([list(range(10))], 2, True) == [[[0, 1, 2, 3, 4]], [[5, 6, 7, 8, 9]]]
+    assert _chunks([[0, 1, 2, 3]], 3, True) == [[[0]], [[1, 2]], [[3]]]
+    assert _chunks([[0, 1, 2], [5]], 2, False) == [[[0], [2]], [[1], [5]]]     # stills: interleaved
+
+
 def test_four_stills(video, ict_model_dir, run_cli):
     """Four stills (front, left, right, up), each its group's only candidate."""
     cap, truth, tmp = video
@@ -314,6 +350,47 @@ def test_depth_preprocessing_never_crosses_the_silhouette():
     assert (out[:, 41:] == 0).all() and (out[:10] == 0).all()
     assert fill_enclosed_holes(d, 0, 0.01) is d
     assert remove_flying_pixels(np.zeros((4, 4), np.float32), 0.02).max() == 0
+
+
+def test_depth_preprocessing_of_a_box_equals_the_whole_maps():
+    """``preprocess_box`` / ``preprocess_near`` (candidates preprocess only their landmarks' box) give
+    the whole map's bytes: every step is local, and OpenCV's float bilateral filter does not
+    depend on the crop's value range (a crop without the map's far wall or its holes)."""
+    from hifihead.capture.camera import Intrinsics
+    from hifihead.frames.depth import lift, preprocess_box, preprocess_near
+    rng = np.random.default_rng(3)
+    s = Depth()
+    yy, xx = np.mgrid[:120, :100]
+    d = (0.45 + 0.03 * np.cos(xx / 9.0) * np.sin(yy / 13.0) + rng.normal(0, 0.002, (120, 100))).astype(np.float32)
+    d[(xx - 50) ** 2 / 40 ** 2 + (yy - 60) ** 2 / 55 ** 2 > 1] = 0         # the silhouette
+    d[rng.random(d.shape) < 0.03] = 0                                       # holes, some filled
+    d[:8, :30] = 0.95                                                       # a far wall in range
+    d[60, 20:24] = 0.49                                                     # flying pixels
+    whole = preprocess(d, s)
+    for box in [(30, 40, 70, 90), (0, 0, 25, 20), (85, 100, 100, 120), (48, 58, 52, 62)]:
+        part, (x0, y0) = preprocess_box(d, s, box)
+        assert np.array_equal(part, whole[y0:y0 + part.shape[0], x0:x0 + part.shape[1]]), box
+    K = Intrinsics(100, 120, 110.0, 110.0, 49.5, 59.5)
+    pts = np.stack([rng.uniform(-5, 105, 300), rng.uniform(-5, 125, 300)], axis=1)   # some outside
+    assert np.array_equal(lift(pts, preprocess_near(pts, d, s, K, K), K, K), lift(pts, whole, K, K), equal_nan=True)
+
+
+def test_a_candidates_depth_rows_hold_its_box(tmp_path):
+    """Candidates read only the stored depth rows behind their box (``stored_rows`` of the
+    upright region, ``read_exr(rows=)``): the same pixels there, zeros elsewhere."""
+    from hifihead.capture.camera import rotate_image, stored_rows
+    rng = np.random.default_rng(4)
+    a = rng.random((12, 9)).astype(np.float32)
+    artefacts.write_exr(tmp_path / "d.exr", a, compression="rle")
+    for rot in (0, 90, 180, 270):
+        up = rotate_image(a, rot)
+        for _ in range(10):
+            x0, y0 = rng.integers(0, up.shape[1]), rng.integers(0, up.shape[0])
+            x1, y1 = rng.integers(x0 + 1, up.shape[1] + 1), rng.integers(y0 + 1, up.shape[0] + 1)
+            r0, r1 = stored_rows((x0, y0, x1, y1), rot, a.shape)
+            part = artefacts.read_exr(tmp_path / "d.exr", (r0, r1))
+            assert np.array_equal(rotate_image(part, rot)[y0:y1, x0:x1], up[y0:y1, x0:x1]), rot
+            assert not part[:r0].any() and not part[r1:].any()
 
 
 def test_ransac_rejects_outliers():
