@@ -110,8 +110,10 @@ head:
 # build-3dmm (`snakemake build_3dmm`): the source population, the augmented basis and the
 # default shape basis of fit-init and optimize (`combined`: ICT's 100 whole-head modes + the
 # augmented face directions they lack, `hifihead model combine`; docs/build-3dmm.md). The
-# default fit was measured with these sizes (the paper's set is 100,000: ~3x the build time);
-# 100 heads / 10,000 build in a fifth of the time but fit the mouth no better than ICT.
+# default fit was measured with these sizes (the paper's set is 100,000: ~3x the build time).
+# `demo`: the same build at a small size into folders of its own (`snakemake
+# combine_basis_demo`), the basis the demo capture fits with (captures.demo.model) so that a
+# fresh clone's demo builds in minutes; any other key of the full build may be set there too.
 build_3dmm:
   population: data/population
   n_heads: 200
@@ -123,6 +125,12 @@ build_3dmm:
   out: models/augmented
   combined: models/combined
   combined_modes: 60  # the largest augmented directions (more let the depth fit reshape the lips)
+  demo:               # 100 heads / 10,000: ~6 min wall instead of ~20; fits the mouth no better than ICT
+    population: data/population-demo
+    n_heads: 100
+    n_generated: 10000
+    out: models/augmented-demo
+    combined: models/combined-demo
 
 # rig: the ARKit blendshapes (hifihead rig). method: how ICT's expression shapes reach the
 # completed head: additive (ICT's offsets as they are; seals lids and lips best, docs/rig.md)
@@ -161,6 +169,7 @@ captures:
     format: auto      # auto | record3d | portrait | hifi3dface-folder | rgbd-folder
     rotate: auto      # auto | 0 | 90 | 180 | 270 (degrees clockwise that turn frames upright)
     truth: data/demo/truth   # optional: ground truth of a simulated capture (scored in results/demo/score)
+    model: models/combined-demo   # optional: the capture's shape basis (default optimize.model): the demo's small build
 
 # select-frames: the paper's two-stage frame selection (schema: data_schema/config.schema.json).
 # Angles in degrees (yaw > 0: the subject turns to their left; pitch > 0: chin up), lengths in

@@ -12,8 +12,38 @@ from snakemake.settings.types import DeploymentMethod
 RESULTS = config["results"]
 MODEL_DIR = config["model"]["package"]
 # The shape basis of fit-init and optimize (config optimize.model: by default the combined
-# basis of rule combine_basis, or the ICT import); both stages must fit the same one.
+# basis of rule combine_basis, or the ICT import); both stages must fit the same one. A
+# capture may name its own (captures.NAME.model: the demo's is the small build's).
 FIT_MODEL = (config.get("optimize") or {}).get("model") or MODEL_DIR
+
+
+def fit_model(wildcards):
+    """The shape basis the capture is fitted with: captures.NAME.model, else optimize.model."""
+    return capture_config(wildcards.capture).get("model") or FIT_MODEL
+
+
+def shape_builds():
+    """The shape-basis builds of rules/build_3dmm.smk, rule-name suffix -> settings: '' the
+    full-size default (config build_3dmm), '_demo' the same build at build_3dmm.demo's sizes
+    into folders of its own; each with its number of population shards."""
+    b3 = dict(config["build_3dmm"])
+    demo = b3.pop("demo", None)
+    builds = {"": b3, **({"_demo": {**b3, **demo}} if demo else {})}
+    return {k: {**b, "n_shards": -(-b["n_heads"] // b["shard_size"])} for k, b in builds.items()}
+
+
+SHAPE_BUILDS = shape_builds()
+
+
+def shard_first(build):
+    """params function: the first subject of a population shard of ``build``."""
+    return lambda wildcards: int(wildcards.shard) * build["shard_size"]
+
+
+def shard_count(build):
+    """params function: the subjects in a shard (the last holds the remainder when n_heads is
+    not a multiple of shard_size)."""
+    return lambda wildcards: min(build["shard_size"], build["n_heads"] - int(wildcards.shard) * build["shard_size"])
 
 
 def hifihead_command():

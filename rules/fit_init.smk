@@ -5,7 +5,7 @@
 rule fit_init:
     input:
         views=rules.select_frames.output.views,
-        model=FIT_MODEL,
+        model=fit_model,
         albedo=ALBEDO_DIR,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/fit-init"),

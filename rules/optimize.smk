@@ -10,7 +10,7 @@ rule optimize:
     input:
         views=rules.select_frames.output.views,
         init=rules.fit_init.output.fit,
-        model=FIT_MODEL,
+        model=fit_model,
         albedo=ALBEDO_DIR,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/optimize"),

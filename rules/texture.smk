@@ -97,7 +97,7 @@ rule regional_fit:
         views=rules.select_frames.output.views,
         optimize=rules.optimize.output.fit,
         bases=TEXTURE_DIR,
-        model=FIT_MODEL,
+        model=fit_model,
     output:
         fit=directory(f"{RESULTS}/{{capture}}/regional-fit"),
     params:
