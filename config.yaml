@@ -84,8 +84,11 @@ optimize:
     hair_bound_mm: 15.0    # within this of facial hair the depth only bounds the skin from outside (0: off)
   vertex_refine:           # last: per-vertex offset of the face toward the fused depth (beyond the basis)
     enabled: true          # false (or hifihead optimize --no-vertex-refine) keeps the basis shape
-    smooth: 30.0           # thin-plate weight of the offset (h in mm)
+    smooth: 15.0           # thin-plate weight of the offset (h in mm)
     ridge: 0.3             # weight of |h|^2: holds the offset where the depth says little
+    reverse_weight: 0.0    # vertex -> depth pairs beside depth -> vertex (0: off: they pulled the walls
+                           # no view sees, lip seam and nostrils, onto the depth)
+    max_distance_mm: 1.5   # pairs farther apart do not count
     move_views: true       # a rigid correction of every view but the front, solved with the offset
     filter_blur: true      # the blur of select-frames' depth filter (views.json depth_blur_px) forward-modelled
     prior_noise_mm: 0.3    # smooth and ridge were tuned at this depth noise; cleaner (fused) depth

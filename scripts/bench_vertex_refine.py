@@ -2,6 +2,7 @@
 """Speed of optimize's vertex refinement (fitting/vertex_refine.py) on the demo capture.
 
     python scripts/bench_vertex_refine.py [--views results/demo/views] [--optimize results/demo/optimize] [--runs 5]
+        [--set KEY=VALUE ...]     # a vertex_refine setting other than the default (e.g. reverse_weight=0.25)
 
 Runs the refinement (fused depth + solve) on a finished optimize fit N times in this process
 (the model and the imports loaded once, as inside optimize) and prints the median and best
@@ -30,6 +31,7 @@ def main() -> int:
     ap.add_argument("--optimize", type=Path, default=REPO / "results/demo/optimize")
     ap.add_argument("--model", type=Path, default=REPO / "models/ict")
     ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="vertex_refine setting")
     a = ap.parse_args()
     from hifihead.fitting import settings as S
     from hifihead.fitting import vertex_refine as VR
@@ -42,7 +44,7 @@ def main() -> int:
     poses = np.stack([np.asarray(u["model_to_camera"], np.float64).reshape(4, 4) for u in doc["views_used"]])
     front = [u["group"] for u in doc["views_used"]].index(doc["reference"]["group"])
     ident = np.asarray(doc["shape"]["identity"], np.float64)
-    s = S.Settings()
+    s = S.make({}, S.parse_overrides([f"vertex_refine.{x}" for x in a.set]))
     runs = []
     for _ in range(a.runs):
         t, c = time.perf_counter(), time.process_time()

@@ -74,13 +74,14 @@ class VertexRefine:
 
     enabled: bool = True                 # --no-vertex-refine / vertex_refine.enabled=false switch it off
     iterations: int = 3                  # IRLS / Gauss-Newton steps (closest points re-paired each; 4: same score)
-    smooth: float = 30.0                 # weight of |L h|^2 (L: degree-normalised graph Laplacian, h in mm)
+    smooth: float = 15.0                 # weight of |L h|^2 (L: degree-normalised graph Laplacian, h in mm)
     ridge: float = 0.3                   # weight of |h|^2 (mm^2): holds the offset where the depth says little
                                          # (tuned on 2 seed-4000 heads: 0.01 / 0.1 / 0.3 / 1 / 3)
     l1_delta_mm: float = 0.3             # IRLS towards L1 beyond this residual
-    reverse_weight: float = 0.25         # vertex -> depth pairs relative to depth -> model
+    reverse_weight: float = 0.0          # vertex -> depth pairs relative to depth -> model (0: off; they pull
+                                         # the walls no view sees, lip seam and nostrils, onto the depth)
     voxel_mm: float = 0.5                # one depth sample per cube of this side
-    max_distance_mm: float = 3.0         # pairs farther apart do not count
+    max_distance_mm: float = 1.5         # pairs farther apart do not count
     crop_mm: float = 10.0                # depth kept within this of the placed face
     cg_tolerance: float = 1e-6           # relative residual of each linear solve
     move_views: bool = True              # solve a rigid correction of every view but the front, jointly

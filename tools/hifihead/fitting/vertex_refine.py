@@ -10,7 +10,10 @@ closest points re-paired each time):
   + reverse_weight sum_i w_i rho(n_i . (X_i(h) - q_i))   model vertex -> closest depth point
   + smooth sum_i |(L h)_i|^2 + ridge |h|^2
 
-with rho the same IRLS towards L1 as the depth refinement (delta ``l1_delta_mm``), w_s the
+(the vertex -> depth term is off by default, ``reverse_weight`` 0: it pulled the walls no view
+sees, the lip seam and the nostrils, onto the depth in front of them; pairs farther apart than
+``max_distance_mm``, 1.5, do not count) with rho the same IRLS towards L1 as the depth
+refinement (delta ``l1_delta_mm``), w_s the
 sample's area weight (``depth_refine``'s voxel thinning: one sample per voxel, 1/n when n
 views share it) times its view's MAP weight (depth_noise_reference / sigma)^2 from the
 views' estimated depth noise (``fitting.quality``), and L the degree-normalised graph
@@ -131,17 +134,12 @@ def solve(base: np.ndarray, normals: np.ndarray, triangles: np.ndarray, Q: spars
         r1 = 1e3 * ((c.points[ok] - G[ok]) * ns).sum(1)
         J1 = _rows(len(tri), tri, c.bary[ok] * np.einsum("md,mjd->mj", ns, normals[tri]), npar)
         w1 = point_weights[ok] * delta / np.sqrt(r1 ** 2 + delta ** 2)
-        # model vertex -> depth, each view's surface where its correction puts it
-        dist2, q2, n2, bnd2, g2 = SF._closest_over_groups(target.surfaces, D, X)
-        ok2 = (dist2 <= s.max_distance_mm * 1e-3) & ~bnd2
-        r2 = 1e3 * ((X[ok2] - q2[ok2]) * n2[ok2]).sum(1)
-        idx = np.flatnonzero(ok2)
-        J2 = _rows(len(idx), idx[:, None], (n2[ok2] * normals[ok2]).sum(1, keepdims=True), npar)
-        w2 = s.reverse_weight * group_weights[g2[ok2]] * delta / np.sqrt(r2 ** 2 + delta ** 2)
+        # model vertex -> depth, each view's surface where its correction puts it (off at weight 0:
+        # no BVH queries)
+        J2, r2, w2, ok2 = _reverse_pairs(target, D, X, normals, group_weights, o, n, npar, free, s)
         if free:
             # a depth point of group g moves with its correction: d r = -((q - o) x n) . w - n . t
             J1 = J1 + _pose_rows(G[ok], ns, grp[ok], o, n, npar)
-            J2 = J2 + _pose_rows(q2[ok2], n2[ok2], g2[ok2], o, n, npar)
         history.append(float(np.abs(r1).mean()) if len(r1) else float("nan"))
         pairs = {"samples_to_model": int(ok.sum()), "model_to_depth": int(ok2.sum())}
         # r(x') = r + J (x' - x), x = (h, 0): minimise sum w r(x')^2 + x'^T reg x'
@@ -157,6 +155,25 @@ def solve(base: np.ndarray, normals: np.ndarray, triangles: np.ndarray, Q: spars
             w = x[n + 6 * (g - 1):n + 6 * g]
             D[g] = SF._twist(np.concatenate([w[:3], 1e-3 * w[3:]]), o) @ D[g]
     return h * 1e-3, D, {"mean_abs_mm_history": history, "pairs": pairs}
+
+
+def _reverse_pairs(target: SF.Target, D: np.ndarray, X: np.ndarray, normals: np.ndarray,
+                   group_weights: np.ndarray, o: np.ndarray, n: int, npar: int, free: int,
+                   s: VertexRefine) -> tuple[sparse.csr_matrix, np.ndarray, np.ndarray, np.ndarray]:
+    """The vertex -> depth term of ``solve`` at the surface ``X`` (n, 3): Jacobian (m, npar),
+    residuals (m,) mm, IRLS weights (m,) and the paired vertices (n,) bool; empty at
+    ``s.reverse_weight`` 0."""
+    if s.reverse_weight <= 0:
+        return sparse.csr_matrix((0, npar)), np.zeros(0), np.zeros(0), np.zeros(n, bool)
+    dist2, q2, n2, bnd2, g2 = SF._closest_over_groups(target.surfaces, D, X)
+    ok2 = (dist2 <= s.max_distance_mm * 1e-3) & ~bnd2
+    r2 = 1e3 * ((X[ok2] - q2[ok2]) * n2[ok2]).sum(1)
+    idx = np.flatnonzero(ok2)
+    J2 = _rows(len(idx), idx[:, None], (n2[ok2] * normals[ok2]).sum(1, keepdims=True), npar)
+    w2 = s.reverse_weight * group_weights[g2[ok2]] * s.l1_delta_mm / np.sqrt(r2 ** 2 + s.l1_delta_mm ** 2)
+    if free:
+        J2 = J2 + _pose_rows(q2[ok2], n2[ok2], g2[ok2], o, n, npar)
+    return J2, r2, w2, ok2
 
 
 def _pose_rows(q: np.ndarray, nrm: np.ndarray, group: np.ndarray, o: np.ndarray, n: int,
