@@ -75,6 +75,8 @@ class VertexRefine:
     enabled: bool = True                 # --no-vertex-refine / vertex_refine.enabled=false switch it off
     iterations: int = 3                  # IRLS / Gauss-Newton steps (closest points re-paired each; 4: same score)
     smooth: float = 15.0                 # weight of |L h|^2 (L: degree-normalised graph Laplacian, h in mm)
+                                         # (15 with reverse_weight 0 and max_distance_mm 1.5: tuned on 6
+                                         # seed-4000 heads, combined basis; docs/fitting-evaluation.md)
     ridge: float = 0.3                   # weight of |h|^2 (mm^2): holds the offset where the depth says little
                                          # (tuned on 2 seed-4000 heads: 0.01 / 0.1 / 0.3 / 1 / 3)
     l1_delta_mm: float = 0.3             # IRLS towards L1 beyond this residual
