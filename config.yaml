@@ -86,8 +86,11 @@ optimize:
     hair_bound_mm: 15.0    # within this of facial hair the depth only bounds the skin from outside (0: off)
   vertex_refine:           # last: per-vertex offset of the face toward the fused depth (beyond the basis)
     enabled: true          # false (or hifihead optimize --no-vertex-refine) keeps the basis shape
-    smooth: 30.0           # thin-plate weight of the offset (h in mm)
+    smooth: 15.0           # thin-plate weight of the offset (h in mm)
     ridge: 0.3             # weight of |h|^2: holds the offset where the depth says little
+    reverse_weight: 0.0    # vertex -> depth pairs beside depth -> vertex (0: off: they pulled the walls
+                           # no view sees, lip seam and nostrils, onto the depth)
+    max_distance_mm: 1.5   # pairs farther apart do not count
     move_views: true       # a rigid correction of every view but the front, solved with the offset
     filter_blur: true      # the blur of select-frames' depth filter (views.json depth_blur_px) forward-modelled
     prior_noise_mm: 0.3    # smooth and ridge were tuned at this depth noise; cleaner (fused) depth
@@ -112,8 +115,10 @@ head:
 # build-3dmm (`snakemake build_3dmm`): the source population, the augmented basis and the
 # default shape basis of fit-init and optimize (`combined`: ICT's 100 whole-head modes + the
 # augmented face directions they lack, `hifihead model combine`; docs/build-3dmm.md). The
-# default fit was measured with these sizes (the paper's set is 100,000: ~3x the build time);
-# 100 heads / 10,000 build in a fifth of the time but fit the mouth no better than ICT.
+# default fit was measured with these sizes (the paper's set is 100,000: ~3x the build time).
+# `demo`: the same build at a small size into folders of its own (`snakemake
+# combine_basis_demo`), the basis the demo capture fits with (captures.demo.model) so that a
+# fresh clone's demo builds in minutes; any other key of the full build may be set there too.
 build_3dmm:
   population: data/population
   n_heads: 200
@@ -125,6 +130,12 @@ build_3dmm:
   out: models/augmented
   combined: models/combined
   combined_modes: 60  # the largest augmented directions (more let the depth fit reshape the lips)
+  demo:               # 100 heads / 10,000: ~6 min wall instead of ~20; fits the mouth no better than ICT
+    population: data/population-demo
+    n_heads: 100
+    n_generated: 10000
+    out: models/augmented-demo
+    combined: models/combined-demo
 
 # rig: the ARKit blendshapes (hifihead rig). method: how ICT's expression shapes reach the
 # completed head: additive (ICT's offsets as they are; seals lids and lips best, docs/rig.md)
@@ -163,6 +174,7 @@ captures:
     format: auto      # auto | record3d | portrait | hifi3dface-folder | rgbd-folder
     rotate: auto      # auto | 0 | 90 | 180 | 270 (degrees clockwise that turn frames upright)
     truth: data/demo/truth   # optional: ground truth of a simulated capture (scored in results/demo/score)
+    model: models/combined-demo   # optional: the capture's shape basis (default optimize.model): the demo's small build
 
 # select-frames: the paper's two-stage frame selection (schema: data_schema/config.schema.json).
 # Angles in degrees (yaw > 0: the subject turns to their left; pitch > 0: chin up), lengths in
