@@ -373,7 +373,7 @@ def test_depth_refine_recovers_shape_and_pose_from_the_depth(ict_model, scene):
     front0 = np.asarray(idoc["poses"][0]["model_to_camera"]).reshape(4, 4)
     T0 = np.stack([poses[g] @ np.linalg.inv(poses["front"]) @ front0 for g in ("front", "left", "right")])
     K = len(c_true)
-    r = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K), S.Refine())
+    r = depth_refine.refine(ict_model, root / "views", views, T0, 0, np.zeros(K), S.Refine())
     err0 = _init_error(ict_model, root, c_true, poses)
     errs = [face_error_mm(ict_model, r.identity, r.poses[b], c_true, poses[g])
             for b, g in enumerate(("front", "left", "right"))]
@@ -385,18 +385,24 @@ def test_depth_refine_recovers_shape_and_pose_from_the_depth(ict_model, scene):
     assert np.allclose(rel, rel0, atol=1e-9)
 
 
+def _views_and_init_poses(scene):
+    """The scene's views.json views, fit-init's poses (V, 4, 4), the truth's coefficients and
+    poses, and the view groups."""
+    root, c_true, poses = scene
+    vdoc = json.loads((root / "views" / "views.json").read_text())
+    idoc = json.loads((root / "init" / "fit-init.json").read_text())
+    T0 = np.stack([np.asarray(p["model_to_camera"]).reshape(4, 4) for p in idoc["poses"]])
+    return root, vdoc["views"], T0, c_true, poses, ("front", "left", "right")
+
+
 def test_depth_refine_coarse_iterations_reach_the_same_fit(ict_model, scene):
     """Three Gauss-Newton steps on every 4th depth sample first (``coarse_iterations``), then
     all samples: the fit ends where the all-sample fit does (achieved 0.014 mm apart; errors
     0.157 / 0.165 mm against the truth)."""
     from hifihead.fitting import depth_refine
-    root, c_true, poses = scene
-    vdoc = json.loads((root / "views" / "views.json").read_text())
-    idoc = json.loads((root / "init" / "fit-init.json").read_text())
-    T0 = np.stack([np.asarray(p["model_to_camera"]).reshape(4, 4) for p in idoc["poses"]])
+    root, views, T0, c_true, poses, groups = _views_and_init_poses(scene)
     K = len(c_true)
-    groups = ("front", "left", "right")
-    fits = [depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K),
+    fits = [depth_refine.refine(ict_model, root / "views", views, T0, 0, np.zeros(K),
                                 S.Refine(views_move=True, coarse_iterations=ci, coarse_stride=4)) for ci in (0, 3)]
     err = [max(face_error_mm(ict_model, f.identity, f.poses[b], c_true, poses[g]) for b, g in enumerate(groups))
            for f in fits]
@@ -409,14 +415,10 @@ def test_depth_refine_moves_misaligned_views(ict_model, scene):
     """With fit-init's independently perturbed poses (1 deg, 2 mm each) the views' depth does
     not line up; views_move gives each non-front view its own rigid correction and recovers."""
     from hifihead.fitting import depth_refine
-    root, c_true, poses = scene
-    vdoc = json.loads((root / "views" / "views.json").read_text())
-    idoc = json.loads((root / "init" / "fit-init.json").read_text())
-    T0 = np.stack([np.asarray(p["model_to_camera"]).reshape(4, 4) for p in idoc["poses"]])
+    root, views, T0, c_true, poses, groups = _views_and_init_poses(scene)
     K = len(c_true)
-    groups = ("front", "left", "right")
-    fixed = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K), S.Refine())
-    moved = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K),
+    fixed = depth_refine.refine(ict_model, root / "views", views, T0, 0, np.zeros(K), S.Refine())
+    moved = depth_refine.refine(ict_model, root / "views", views, T0, 0, np.zeros(K),
                                 S.Refine(views_move=True))
     err_fixed = max(face_error_mm(ict_model, fixed.identity, fixed.poses[b], c_true, poses[g]) for b, g in enumerate(groups))
     err_moved = max(face_error_mm(ict_model, moved.identity, moved.poses[b], c_true, poses[g]) for b, g in enumerate(groups))
