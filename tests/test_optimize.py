@@ -373,7 +373,7 @@ def test_depth_refine_recovers_shape_and_pose_from_the_depth(ict_model, scene):
     front0 = np.asarray(idoc["poses"][0]["model_to_camera"]).reshape(4, 4)
     T0 = np.stack([poses[g] @ np.linalg.inv(poses["front"]) @ front0 for g in ("front", "left", "right")])
     K = len(c_true)
-    r = depth_refine.refine(ict_model, root / "views", views, T0, 0, np.zeros(K), S.Refine())
+    r = depth_refine.refine(ict_model, root / "views", vdoc["views"], T0, 0, np.zeros(K), S.Refine())
     err0 = _init_error(ict_model, root, c_true, poses)
     errs = [face_error_mm(ict_model, r.identity, r.poses[b], c_true, poses[g])
             for b, g in enumerate(("front", "left", "right"))]
