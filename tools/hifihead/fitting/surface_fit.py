@@ -94,6 +94,13 @@ def _normal_rows(corners: np.ndarray, bary: np.ndarray, normals: np.ndarray, n: 
     return sparse.csr_matrix((vals, cols, np.arange(0, 3 * j * m + 1, 3 * j, dtype=np.int32)), shape=(m, 3 * n))
 
 
+def weighted_rows(J: sparse.spmatrix, w: np.ndarray) -> sparse.csr_matrix:
+    """diag(w) J for a sparse (m, p) J and weights (m,): its rows scaled in place of a sparse
+    product with the diagonal (the same values, one sparse product less)."""
+    J = J.tocsr()
+    return sparse.csr_matrix((J.data * np.repeat(w, np.diff(J.indptr)), J.indices, J.indptr), shape=J.shape)
+
+
 def _accumulate(A: np.ndarray, b: np.ndarray, Bf: np.ndarray,
                 sets: list[tuple[sparse.csr_matrix, np.ndarray, np.ndarray, np.ndarray]]) -> None:
     """A += J^T diag(w) J and b += J^T (w r) over pair sets (S, P, w, r), each of m pairs with
@@ -109,7 +116,7 @@ def _accumulate(A: np.ndarray, b: np.ndarray, Bf: np.ndarray,
         return
     M = SwP = Swr = None
     for S, P, w, r in sets:
-        Sw = sparse.csr_matrix((S.data * np.repeat(w, np.diff(S.indptr)), S.indices, S.indptr), shape=S.shape).T
+        Sw = weighted_rows(S, w).T
         M = Sw @ S if M is None else M + Sw @ S
         SwP = Sw @ P if SwP is None else SwP + Sw @ P
         Swr = Sw @ r if Swr is None else Swr + Sw @ r

@@ -144,7 +144,7 @@ def solve(base: np.ndarray, normals: np.ndarray, triangles: np.ndarray, Q: spars
         pairs = {"samples_to_model": int(ok.sum()), "model_to_depth": int(ok2.sum())}
         # r(x') = r + J (x' - x), x = (h, 0): minimise sum w r(x')^2 + x'^T reg x'
         x = np.concatenate([h, np.zeros(6 * free)])
-        A = (_weighted_rows(J1, w1).T @ J1 + _weighted_rows(J2, w2).T @ J2 + reg).tocsr()
+        A = (SF.weighted_rows(J1, w1).T @ J1 + SF.weighted_rows(J2, w2).T @ J2 + reg).tocsr()
         b = J1.T @ (w1 * (J1 @ x - r1)) + J2.T @ (w2 * (J2 @ x - r2))
         # SPD, the offsets' block diagonally dominated by the data: CG from the last h converges
         # in tens of steps (a sparse LU of the thin-plate system takes ~20x longer), preconditioned
@@ -155,13 +155,6 @@ def solve(base: np.ndarray, normals: np.ndarray, triangles: np.ndarray, Q: spars
             w = x[n + 6 * (g - 1):n + 6 * g]
             D[g] = SF._twist(np.concatenate([w[:3], 1e-3 * w[3:]]), o) @ D[g]
     return h * 1e-3, D, {"mean_abs_mm_history": history, "pairs": pairs}
-
-
-def _weighted_rows(J: sparse.spmatrix, w: np.ndarray) -> sparse.csr_matrix:
-    """diag(w) J for a sparse (m, p) J and weights (m,): its rows scaled in place of a sparse
-    product with the diagonal (the same values; one sparse product less per term)."""
-    J = J.tocsr()
-    return sparse.csr_matrix((J.data * np.repeat(w, np.diff(J.indptr)), J.indices, J.indptr), shape=J.shape)
 
 
 def _reverse_pairs(target: SF.Target, D: np.ndarray, X: np.ndarray, normals: np.ndarray,
