@@ -107,6 +107,7 @@ def report_inputs(wildcards):
     folders = [rules.ingest.output.capture, rules.select_frames.output.views, rules.fit_init.output.fit,
                rules.optimize.output.fit, rules.regional_fit.output.fit, rules.refine_maps.output.maps,
                rules.complete_head.output.head, rules.rig.output.rig, rules.hair.output.hair,
+               rules.head_textures.output.textures,
                rules.export.output.export]
     if c in captures_with_truth():
         folders.append(rules.score_geometry.output.score)

@@ -1,6 +1,8 @@
-# Head completion (hifihead model build-head, hifihead complete-head): the head model (plain
-# PCA over regions B u C) from the albedo population's full heads (config.yaml: head), then
-# the full head with eyes, teeth and UV tiles per capture from optimize and the face maps.
+# Head completion (hifihead model build-head, hifihead complete-head, hifihead head-textures):
+# the head model (plain PCA over regions B u C) from the albedo population's full heads
+# (config.yaml: head), then per capture the full head with eyes and teeth from optimize (so
+# that the rig and the hair run beside regional-fit and refine-maps), and its UV tiles from
+# the face maps.
 #   snakemake --cores 2 models/head
 
 HEAD = config.get("head", {}) or {}
@@ -36,7 +38,6 @@ rule complete_head:
     input:
         views=rules.select_frames.output.views,
         optimize=rules.optimize.output.fit,
-        maps=rules.refine_maps.output.maps,
         model=MODEL_DIR,
         head_model=HEAD_MODEL_DIR,
     output:
@@ -54,6 +55,30 @@ rule complete_head:
     conda:
         "../envs/hifihead.yaml"
     shell:
-        "{params.hifihead} complete-head {input.views:q} {input.optimize:q} {input.maps:q} --out {output.head:q} "
+        "{params.hifihead} complete-head {input.views:q} {input.optimize:q} --out {output.head:q} "
         "--model {input.model:q} --head-model {input.head_model:q} --ridge {params.ridge} "
         "--back-weight {params.back_weight} > {log:q} 2>&1"
+
+
+rule head_textures:
+    input:
+        head=rules.complete_head.output.head,
+        maps=rules.refine_maps.output.maps,
+        model=MODEL_DIR,
+        head_model=HEAD_MODEL_DIR,
+    output:
+        textures=directory(f"{RESULTS}/{{capture}}/head-textures"),
+    params:
+        hifihead=HIFIHEAD,
+    log:
+        f"logs/{{capture}}/head_textures.log",
+    # the tiles at the face maps' size, the seam match and PNG writes: ~0.5 s
+    threads: 1
+    resources:
+        mem_mb=1500,
+        runtime=5,
+    conda:
+        "../envs/hifihead.yaml"
+    shell:
+        "{params.hifihead} head-textures {input.head:q} {input.maps:q} --out {output.textures:q} "
+        "--model {input.model:q} --head-model {input.head_model:q} > {log:q} 2>&1"

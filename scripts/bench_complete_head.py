@@ -1,14 +1,14 @@
-"""Benchmark ``hifihead complete-head``: best of N runs of the whole command (wall, incl.
-Python start-up, imports, model loading and writing) and of the stage's own
-``timings.total_s``, with the CPU time (user + sys) of each.
+"""Benchmark ``hifihead complete-head`` and ``hifihead head-textures``: best of N runs of each
+whole command (wall, incl. Python start-up, imports, model loading and writing) and of the
+stage's own ``timings.total_s``, with the CPU time (user + sys) of each.
 
     .venv/bin/python scripts/bench_complete_head.py [--views results/demo/views]
         [--optimize results/demo/optimize] [--maps results/demo/refine-maps]
         [--model models/ict] [--head-model models/head] [--runs 3]
 
 Without --maps, a MAPS folder is made from optimize's albedo.exr upsampled to --maps-px with
-flat normals, EXR and PNG as refine-maps writes them (refine-maps' maps have that size). The target (issue 12): complete-head
-<= 1 s on 2 cores. On a machine shared with other jobs, compare CPU times as well as wall
+flat normals, EXR and PNG as refine-maps writes them (refine-maps' maps have that size). The
+target (issue 12): complete-head <= 1 s on 2 cores. On a machine shared with other jobs, compare CPU times as well as wall
 times: the load average is printed.
 """
 
@@ -56,11 +56,15 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         maps = Path(args.maps) if args.maps else make_maps(Path(args.optimize), Path(tmp) / "maps", args.maps_px)
-        out = Path(tmp) / "head"
-        runs = benchlib.time_command([args.hifihead, "complete-head", args.views, args.optimize, maps, "--out", out,
+        out, tex = Path(tmp) / "head", Path(tmp) / "head-textures"
+        runs = benchlib.time_command([args.hifihead, "complete-head", args.views, args.optimize, "--out", out,
                                       "--model", args.model, "--head-model", args.head_model],
                                      out / "head.json", args.runs, "complete-head")
-    benchlib.summary(f"complete-head {args.optimize} (maps {maps.name if args.maps else f'{args.maps_px} px'})", runs)
+        tex_runs = benchlib.time_command([args.hifihead, "head-textures", out, maps, "--out", tex,
+                                          "--model", args.model, "--head-model", args.head_model],
+                                         tex / "textures.json", args.runs, "head-textures")
+    benchlib.summary(f"complete-head {args.optimize}", runs)
+    benchlib.summary(f"head-textures (maps {maps.name if args.maps else f'{args.maps_px} px'})", tex_runs)
 
 
 if __name__ == "__main__":

@@ -34,12 +34,12 @@ sys.path.insert(0, str(REPO / "tests"))
 def full_size_rig(model: Path, root: Path, albedo: Path | None) -> None:
     """The tests' ICT rig fixture with 2048 maps for tiles 0 and 1 (smooth content, so the
     PNGs compress like real maps rather than like noise)."""
-    from test_export import make_ict_rig
+    from test_export import make_ict_rig, textures_of
 
     from hifihead import artefacts
 
     make_ict_rig(model, root, size=512)
-    tex = root / "textures"
+    tex = textures_of(root) / "textures"
     hi = 2048
     if albedo is not None and albedo.is_file():
         a = cv2.resize(artefacts.read_image(albedo)[:, :, :3], (hi, hi), interpolation=cv2.INTER_CUBIC)
@@ -73,7 +73,8 @@ def main() -> None:
         for _ in range(args.runs):
             r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
             t = time.perf_counter()
-            p = subprocess.run([args.hifihead, "export", str(rig), "--out", str(out)], capture_output=True, text=True,
+            p = subprocess.run([args.hifihead, "export", str(rig), "--textures", str(rig.parent / "head-textures"),
+                                "--out", str(out)], capture_output=True, text=True,
                                env=os.environ.copy())
             wall = time.perf_counter() - t
             r1 = resource.getrusage(resource.RUSAGE_CHILDREN)

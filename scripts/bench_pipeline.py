@@ -7,7 +7,7 @@
 The models (models/ict, albedo, texture, refine, head, hair) must exist: they are built once
 and not timed. The stage commands are Snakemake's own (a dry run of the per-capture rules with
 ``--cores 2``, so the rules' threads and settings apply); each run starts from an empty
-``RESULTS/CAPTURE`` and runs the stages one after another (the DAG is a chain), each in a
+``RESULTS/CAPTURE`` and runs the stages one after another (in a DAG order), each in a
 fresh process. Per stage and run:
 
 - wall: seconds from spawning the stage's shell command to its exit;
@@ -25,8 +25,8 @@ total, the load average (1 min) at each stage's start, and a JSON record under R
 
 ``--dag`` instead times the DAG as users run it: ``snakemake --cores 2`` on the capture's export
 (the per-capture rules only), from an empty ``RESULTS/CAPTURE`` each run, so independent jobs
-(hair beside rig) run at once and Snakemake's own start-up and scheduling count: per run the
-wall, the CPU of the whole process tree and the load, medians printed, record
+(complete-head, rig and hair beside regional-fit and refine-maps) run at once and Snakemake's
+own start-up and scheduling count: per run the wall, the CPU of the whole process tree and the load, medians printed, record
 ``RESULTS/bench_dag.json``; the wall of a dry run (Snakemake parsing the workflow and building
 the DAG, no job) is printed beside it.
 
@@ -55,9 +55,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
 from benchlib import measure_command  # noqa: E402
 
-# the per-capture rules in DAG order (everything downstream of the models)
+# the per-capture rules in a DAG order (everything downstream of the models)
 RULES = ["ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps",
-         "complete_head", "rig", "hair", "export"]
+         "complete_head", "rig", "hair", "head_textures", "export"]
 HEAVY = ["torch", "open3d", "mediapipe", "cv2", "OpenImageIO", "scipy", "numba"]
 
 
@@ -166,7 +166,7 @@ def _record(path: Path, capture: str, jobs: list[tuple[str, str]], runs: list[li
 
 
 STAGE_MODULES = ["ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps",
-                 "complete_head", "rig", "hair", "export"]
+                 "complete_head", "rig", "hair", "head_textures", "export"]
 
 _IMPORT_PROBE = """
 import sys, time, json

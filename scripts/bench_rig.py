@@ -5,7 +5,7 @@ start-up, imports, model loading and writing) and of the stage's own ``timings.t
                                           [--method additive] [--runs 3]
 
 Without --head (complete-head not run yet), a head folder is made as tests/test_rig.py makes
-its fixture (a random identity of the model, tiny textures). Prints the CPU time (user +
+its fixture (a random identity of the model). Prints the CPU time (user +
 sys) of the best run and the stage's breakdown. Target (issue 12): rig <= 2 s on 2 cores. On
 a machine shared with other jobs, compare CPU times as well as wall times.
 """

@@ -67,7 +67,7 @@ def make_subject(work: Path, i: int, args) -> Path:
     if not rig.is_dir():
         rig.mkdir()
         (rig / "neutral.ply").write_bytes((d / "optimize" / "mesh.ply").read_bytes())
-        artefacts.write_json(rig / "rig.json", {"format": "hifihead.rig/1", "note": "neutral.ply = optimize/mesh.ply"})
+        artefacts.write_json(rig / "rig.json", {"format": "hifihead.rig/2", "note": "neutral.ply = optimize/mesh.ply"})
     if args.rerun_hair or not (d / "hair").is_dir():
         if (d / "hair").is_dir():
             import shutil

@@ -52,8 +52,8 @@ def main() -> None:
                             "--out", str(d / "hair"), "--library", args.library, "--model", args.model, *forced],
                            check=True)
         if not (d / "export").is_dir():
-            subprocess.run(["hifihead", "export", str(r / "rig"), "--hair", str(d / "hair"), "--out", str(d / "export"),
-                            "--model", args.model], check=True)
+            subprocess.run(["hifihead", "export", str(r / "rig"), "--textures", str(r / "head-textures"),
+                            "--hair", str(d / "hair"), "--out", str(d / "export"), "--model", args.model], check=True)
         web.screenshots(d / "export", [{"name": "front", "weights": {}}], d / "shots",
                         (args.size[0] + VIEWER_PANEL_PX, args.size[1]))
         # the viewer's blendshape panel (250 px) is on the right: keep the canvas

@@ -1,7 +1,8 @@
 """Render a complete-head folder with its textures to PNG, to look at seams and parts.
 
-    python scripts/render_head.py HEAD_DIR OUT.png [--views VIEWS] [--yaw 0 40 -40 180]
+    python scripts/render_head.py HEAD_DIR OUT.png [--textures TEXTURES_DIR] [--yaw 0 40 -40 180]
 
+TEXTURES_DIR: the head's head-textures folder (default: head-textures beside HEAD_DIR).
 A numpy z-buffer render (``render.zbuffer``) of head.ply with every material's albedo
 sampled at the interpolated UVs (bilinear), Lambert-shaded by a light at the camera;
 alpha-masked parts (lashes) are alpha-tested, blended ones (eye occlusion/blend) left out.
@@ -24,8 +25,9 @@ from hifihead.render.uv import uv_to_pixel
 from hifihead.render.zbuffer import rasterize
 
 
-def render(head_dir: Path, yaw_deg: float, size: int = 480) -> np.ndarray:
+def render(head_dir: Path, textures_dir: Path, yaw_deg: float, size: int = 480) -> np.ndarray:
     doc = artefacts.read_json(head_dir / "head.json")
+    materials = artefacts.read_json(textures_dir / "textures.json")["materials"]
     model = package.load(doc["model"])
     v = artefacts.read_ply(head_dir / "head.ply")["vertices"].astype(np.float64)
     centre = v[model.vertex_sets["face"]].mean(0)
@@ -41,7 +43,7 @@ def render(head_dir: Path, yaw_deg: float, size: int = 480) -> np.ndarray:
     part_of = {p: i for i, p in enumerate(model.part_names)}
     tile_of = np.floor(model.uv[model.triangle_uv, 0].mean(1)).astype(int)
     for alpha_pass in ("OPAQUE", "MASK"):
-        for mat in doc["materials"]:
+        for mat in materials:
             if mat["alpha"] != alpha_pass:
                 continue
             tris = np.flatnonzero(np.isin(model.triangle_part, [part_of[p] for p in mat["parts"]]) & (tile_of == mat["tile"]))
@@ -50,7 +52,7 @@ def render(head_dir: Path, yaw_deg: float, size: int = 480) -> np.ndarray:
             t = tris[frags.triangle[hit]]
             b = frags.bary[hit]
             z = frags.depth[hit]
-            tex = artefacts.read_image(head_dir / mat["albedo"])
+            tex = artefacts.read_image(textures_dir / mat["albedo"])
             r = tex.shape[0]
             uv = (model.uv[model.triangle_uv[t]] * b[..., None]).sum(1)
             px = uv_to_pixel(uv, r, mat["tile"]).astype(np.float32)
@@ -72,10 +74,12 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("head", type=Path)
     ap.add_argument("out", type=Path)
+    ap.add_argument("--textures", type=Path, default=None, help="head-textures folder [default: beside HEAD_DIR]")
     ap.add_argument("--yaw", type=float, nargs="+", default=[0.0, 50.0, -50.0, 180.0])
     ap.add_argument("--size", type=int, default=480)
     args = ap.parse_args()
-    artefacts.write_image(args.out, np.hstack([render(args.head, y, args.size) for y in args.yaw]))
+    textures = args.textures or args.head.parent / "head-textures"
+    artefacts.write_image(args.out, np.hstack([render(args.head, textures, y, args.size) for y in args.yaw]))
     print(f"wrote {args.out}")
 
 

@@ -1,8 +1,8 @@
 """hifihead export: GLB writer, UV-seam splitting, morph targets, OBJ, head.json, bad input.
 
 The rig stage is not needed: ``make_ict_rig`` builds a rig folder from the ICT model itself
-(neutral = the mean, targets = ICT's expressions under ARKit names with split halves merged,
-tiny synthetic maps, the contract's materials per UV tile). The browser and validator checks
+(neutral = the mean, targets = ICT's expressions under ARKit names with split halves merged)
+and a head-textures folder beside it (tiny synthetic maps, the materials per UV tile). The browser and validator checks
 are in test_export_web.py.
 """
 
@@ -67,32 +67,39 @@ def _texture(size: int, rgba: tuple[int, ...], seed: int) -> np.ndarray:
     return img
 
 
+def textures_of(rig: Path) -> Path:
+    """The head-textures folder ``make_ict_rig`` writes beside a rig folder (as in a capture's
+    results folder)."""
+    return rig.parent / "head-textures"
+
+
 def make_ict_rig(model_dir: Path, root: Path, size: int = 64, albedo0: Path | None = None) -> Path:
-    """A rig folder (contract layout) of the ICT mean with ICT's expressions; maps of
-    ``size`` pixels (``albedo0``: a real tile-0 albedo PNG instead of the synthetic one)."""
+    """A rig folder (schema layout) of the ICT mean with ICT's expressions, and its
+    head-textures folder beside it (``textures_of``) with maps of ``size`` pixels
+    (``albedo0``: a real tile-0 albedo PNG instead of the synthetic one)."""
     model = package.load(model_dir)
     root.mkdir(parents=True, exist_ok=True)
     artefacts.write_ply(root / "neutral.ply", model.mean, model.triangles)
     np.save(root / "targets.npy", ict_targets(model))
-    tex = root / "textures"
-    tex.mkdir(exist_ok=True)
+    tex_root = textures_of(root)
+    (tex_root / "textures").mkdir(parents=True, exist_ok=True)
     flat = np.zeros((size, size, 3), np.uint8)
     flat[:] = (128, 128, 255)
     mats = []
     for i, (name, parts, tile, alpha, rgba) in enumerate(MATERIALS):
         albedo = f"textures/{name}_albedo.png"
         if name == "skin" and albedo0 is not None:
-            shutil.copyfile(albedo0, root / albedo)
+            shutil.copyfile(albedo0, tex_root / albedo)
         else:
             img = _texture(size, rgba, i)
             if len(rgba) == 4:                       # lashes: strands of coverage along u
                 img[:, :, 3] = np.where(np.arange(size) % 4 < 2, 255, 0)[None, :]
-            artefacts.write_image(root / albedo, img)
+            artefacts.write_image(tex_root / albedo, img)
         normal = None
         if alpha == "OPAQUE" and name not in ("eyes",):
             normal = f"textures/tile{tile}_normal.png"
-            if not (root / normal).exists():
-                artefacts.write_image(root / normal, flat)
+            if not (tex_root / normal).exists():
+                artefacts.write_image(tex_root / normal, flat)
         mats.append({"name": name, "parts": parts, "tile": tile, "albedo": albedo, "normal": normal, "alpha": alpha})
     table = {}
     for n in ARKIT:
@@ -101,11 +108,14 @@ def make_ict_rig(model_dir: Path, root: Path, size: int = 64, albedo0: Path | No
     eyes = {side: model.mean[model.vertex_sets[f"eyeball_{side}"]].mean(axis=0).tolist() for side in ("left", "right")}
     doc = {"head": "fixture: the ICT mean", "model": str(Path(model_dir).resolve()), "method": "additive",
            "targets": ARKIT, "name_table": table, "eye_centres": eyes, "jaw_pivot": [0.0, -0.02, -0.03],
-           "reference": REFERENCE, "materials": mats,
+           "reference": REFERENCE,
            "metrics": {"lid_gap_mm": {"eyeBlinkLeft": 0.0, "eyeBlinkRight": 0.0}, "lip_gap_mm": {"mouthClose": 0.0},
                        "self_intersections": {}, "eye_penetration_mm": {}},
            "timings": {}}
-    artefacts.write_json(root / "rig.json", {"format": "hifihead.rig/1", **doc})
+    artefacts.write_json(root / "rig.json", {"format": "hifihead.rig/2", **doc})
+    artefacts.write_json(tex_root / "textures.json", {
+        "format": "hifihead.head-textures/1", "model": str(Path(model_dir).resolve()), "materials": mats,
+        "metrics": {"texture_seam_max_8bit": {}}, "timings": {}})
     return root
 
 
@@ -118,7 +128,7 @@ def ict_rig(ict_model_dir, tmp_path_factory) -> Path:
 def exported(ict_rig, tmp_path_factory, run_cli_session) -> Path:
     _need_three()
     out = tmp_path_factory.mktemp("export") / "export"
-    r = run_cli_session("export", ict_rig, "--out", out)
+    r = run_cli_session("export", ict_rig, "--textures", textures_of(ict_rig), "--out", out)
     assert r.exit_code == 0, r.output
     return out
 
@@ -296,7 +306,7 @@ def test_hair_joins_as_a_rigid_mesh(ict_rig, tmp_path, run_cli):
     hair = tmp_path / "hair"
     v = make_cap_hair(hair)
     out = tmp_path / "export"
-    r = run_cli("export", ict_rig, "--out", out, "--hair", hair)
+    r = run_cli("export", ict_rig, "--textures", textures_of(ict_rig), "--out", out, "--hair", hair)
     assert r.exit_code == 0, r.output
     doc, binary = glb.read_glb((out / "head.glb").read_bytes())
     m = doc["meshes"][-1]
@@ -313,7 +323,7 @@ def test_bald_hair_adds_no_mesh(ict_rig, tmp_path, run_cli):
     np.savez(hair / "hair.npz", vertices=np.zeros((0, 3), np.float32), normals=np.zeros((0, 3), np.float32),
              uv=np.zeros((0, 2), np.float32), triangles=np.zeros((0, 3), np.int32))
     out = tmp_path / "export"
-    assert run_cli("export", ict_rig, "--out", out, "--hair", hair).exit_code == 0
+    assert run_cli("export", ict_rig, "--textures", textures_of(ict_rig), "--out", out, "--hair", hair).exit_code == 0
     doc = artefacts.read_json(out / "head.json", "hifihead.export/1")
     assert "hair" not in [m["name"] for m in doc["meshes"]] and "bald" in doc["notes"][0]
     assert "hair" not in [m["name"] for m in glb.read_glb((out / "head.glb").read_bytes())[0]["meshes"]]
@@ -322,7 +332,9 @@ def test_bald_hair_adds_no_mesh(ict_rig, tmp_path, run_cli):
 # --- bad input: one error line, exit 2, nothing written ------------------------------------
 
 def _copy_rig(src: Path, dst: Path) -> Path:
+    """A copy of a rig folder and its textures folder."""
     shutil.copytree(src, dst)
+    shutil.copytree(textures_of(src), textures_of(dst))
     return dst
 
 
@@ -330,6 +342,8 @@ def _copy_rig(src: Path, dst: Path) -> Path:
     ("missing", "rig folder not found"),
     ("targets_shape", "targets.npy: shape (51, 26719, 3), expected (52, 26719, 3)"),
     ("texture", "texture of material 'teeth' not found"),
+    ("no_textures", "textures (head-textures) folder not found"),
+    ("old_rig", "expected a JSON object of format 'hifihead.rig/2'"),
     ("vertices", "vertices, the model"),
 ])
 def test_bad_rig_is_one_error_line_and_nothing_written(ict_rig, tmp_path, run_cli, damage, message):
@@ -339,12 +353,16 @@ def test_bad_rig_is_one_error_line_and_nothing_written(ict_rig, tmp_path, run_cl
     if damage == "targets_shape":
         np.save(rig / "targets.npy", np.load(rig / "targets.npy")[:51])
     elif damage == "texture":
-        (rig / "textures" / "teeth_albedo.png").unlink()
+        (textures_of(rig) / "textures" / "teeth_albedo.png").unlink()
+    elif damage == "no_textures":
+        shutil.rmtree(textures_of(rig))
+    elif damage == "old_rig":                  # a rig of the format that carried its own textures
+        artefacts.write_json(rig / "rig.json", {**artefacts.read_json(rig / "rig.json"), "format": "hifihead.rig/1"})
     elif damage == "vertices":
         mesh = artefacts.read_ply(rig / "neutral.ply")
         artefacts.write_ply(rig / "neutral.ply", mesh["vertices"][:100])
     out = tmp_path / "export"
-    r = run_cli("export", rig, "--out", out)
+    r = run_cli("export", rig, "--textures", textures_of(rig), "--out", out)
     assert r.exit_code == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: ") and message in lines[0], r.stderr

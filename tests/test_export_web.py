@@ -16,7 +16,7 @@ from hifihead.export.gltf import build_glb
 from hifihead.export.meshes import build_meshes
 from hifihead.export.rig_folder import load_rig
 
-from test_export import ARKIT, make_cap_hair, make_ict_rig
+from test_export import ARKIT, make_cap_hair, make_ict_rig, textures_of
 
 BACKGROUND = np.array([0x2B, 0x2F, 0x36])      # the viewer's clear colour
 SIZE = (560, 400)                              # page size; the canvas is the page minus the 250 px panel
@@ -35,7 +35,7 @@ def web_export(request, tmp_path_factory, run_cli) -> Path:
     rig = make_ict_rig(request.getfixturevalue("ict_model_dir"), tmp / "rig")
     make_cap_hair(tmp / "hair")
     out = tmp / "export"
-    r = run_cli("export", rig, "--out", out, "--hair", tmp / "hair")
+    r = run_cli("export", rig, "--textures", textures_of(rig), "--out", out, "--hair", tmp / "hair")
     assert r.exit_code == 0, r.output
     return out
 
@@ -101,8 +101,9 @@ def test_three_js_shades_the_tangent_frame_as_gltf_defines_it(request, tmp_path)
     u, v = np.meshgrid(s, 1 - s)
     n = np.stack([-0.6 * np.cos(2 * np.pi * 12 * u), -0.6 * np.cos(2 * np.pi * 12 * v), np.ones_like(u)], -1)
     n /= np.linalg.norm(n, axis=2, keepdims=True)
-    artefacts.write_image(rig_dir / "textures" / "tile0_normal.png", np.round((n + 1) / 2 * 255).astype(np.uint8))
-    rig = load_rig(rig_dir)
+    artefacts.write_image(textures_of(rig_dir) / "textures" / "tile0_normal.png",
+                          np.round((n + 1) / 2 * 255).astype(np.uint8))
+    rig = load_rig(rig_dir, textures_of(rig_dir))
     meshes = build_meshes(rig)
     variants = {"ours": meshes,
                 "derived": [dataclasses.replace(m, primitives=[dataclasses.replace(p, tangents=None)

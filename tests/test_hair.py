@@ -190,7 +190,7 @@ def _write_views(tmp, model, h: scene.SimHead, frames=(0, 1)):
         "hifihead.optimize/1")
     (tmp / "rig").mkdir()
     artefacts.write_ply(tmp / "rig" / "neutral.ply", h.vertices, model.triangles)
-    artefacts.write_json(tmp / "rig" / "rig.json", {"format": "hifihead.rig/1", "note": "test rig"})
+    artefacts.write_json(tmp / "rig" / "rig.json", {"format": "hifihead.rig/2", "note": "test rig"})
     return masks
 
 
@@ -233,7 +233,7 @@ def test_stage_from_the_head_folder(long_hair_case):
     head = tmp / "head"
     head.mkdir(exist_ok=True)
     shutil.copyfile(tmp / "rig" / "neutral.ply", head / "head.ply")
-    (head / "head.json").write_text('{"format": "hifihead.head/1"}')
+    (head / "head.json").write_text('{"format": "hifihead.head/2"}')
     res = CliRunner().invoke(cli, ["hair", "--model", ict_dir(), str(tmp / "views"), str(head), "--out", str(tmp / "hair_h"),
                                    "--library", str(tmp / "lib"), "--resolution", "128"])
     assert res.exit_code == 0, res.output

@@ -1,4 +1,5 @@
-"""complete-head: head model PCA, completion, eyes, teeth, iris, tiles, the CLI and its errors."""
+"""complete-head and head-textures: head model PCA, completion, eyes, teeth, iris, tiles, the CLIs and
+their errors."""
 
 from __future__ import annotations
 
@@ -143,44 +144,96 @@ def _inputs(ict_model, ict_model_dir, fitted, tmp_path, maps_px=64):
     return views, opt, maps
 
 
+def _complete(run_cli, ict_model_dir, head_dir, views, opt, out):
+    return run_cli("complete-head", views, opt, "--out", out, "--model", ict_model_dir, "--head-model", head_dir)
+
+
 def test_cli_writes_the_contract(run_cli, ict_model, ict_model_dir, head_dir, fitted, tmp_path):
     views, opt, maps = _inputs(ict_model, ict_model_dir, fitted, tmp_path)
     out = tmp_path / "head"
-    r = run_cli("complete-head", views, opt, maps, "--out", out, "--model", ict_model_dir, "--head-model", head_dir)
+    r = _complete(run_cli, ict_model_dir, head_dir, views, opt, out)
     assert r.exit_code == 0, r.output
-    doc = artefacts.read_json(out / "head.json", "hifihead.head/1")
+    doc = artefacts.read_json(out / "head.json", "hifihead.head/2")
     m = doc["metrics"]
     assert m["face_change_mm"] == 0.0 and m["teeth_outside_lips"] == 0
     assert max(m["eye_penetration_mm"].values()) <= 0.2
-    s = m["texture_seam_max_8bit"]
-    assert s["skin"] < 15.0 and s["skin"] < 0.5 * s["skin_before"]   # 7.1 at these 64 px maps; 1.3 on the demo
     v = artefacts.read_ply(out / "head.ply")["vertices"]
     assert v.shape == (ict_model.n_vertices, 3)
-    for mat in doc["materials"]:
-        img = artefacts.read_image(out / mat["albedo"])
-        assert img.shape[2] == (3 if mat["alpha"] == "OPAQUE" else 4)
-        assert (out / mat["normal"]).is_file()
-    assert artefacts.read_image(out / "textures" / "tile0_albedo.png").shape[:2] == (64, 64)
-    lash = artefacts.read_image(out / "textures" / "tile6_albedo.png")[..., 3]
-    assert 0 < (lash > 128).mean() < 0.5                         # strands, not a solid card
+    assert sorted(p.name for p in out.iterdir()) == ["head.json", "head.ply"]     # no maps needed, none written
     depth = 0.5 - doc["parts"]["eyeball_left"]["centre"][2]        # the test camera looks down -z from z = 0.5
     assert abs(doc["iris"]["radius_mm"] - 7 * depth / 600 * 1e3) < 0.1
 
+    tex = tmp_path / "head-textures"
+    r = run_cli("head-textures", out, maps, "--out", tex, "--model", ict_model_dir, "--head-model", head_dir)
+    assert r.exit_code == 0, r.output
+    tdoc = artefacts.read_json(tex / "textures.json", "hifihead.head-textures/1")
+    s = tdoc["metrics"]["texture_seam_max_8bit"]
+    assert s["skin"] < 15.0 and s["skin"] < 0.5 * s["skin_before"]   # 7.1 at these 64 px maps; 1.3 on the demo
+    assert {m["name"] for m in tdoc["materials"]} >= {"skin", "head", "eyes", "teeth", "eyelashes"}
+    for mat in tdoc["materials"]:
+        img = artefacts.read_image(tex / mat["albedo"])
+        assert img.shape[2] == (3 if mat["alpha"] == "OPAQUE" else 4)
+        assert (tex / mat["normal"]).is_file()
+    assert artefacts.read_image(tex / "textures" / "tile0_albedo.png").shape[:2] == (64, 64)
+    lash = artefacts.read_image(tex / "textures" / "tile6_albedo.png")[..., 3]
+    assert 0 < (lash > 128).mean() < 0.5                         # strands, not a solid card
 
-@pytest.mark.parametrize("problem", ["missing", "topology", "map_size"])
+
+def test_the_eyes_take_the_heads_iris_colour(run_cli, ict_model, ict_model_dir, head_dir, fitted, tmp_path):
+    """head-textures paints the eyes with head.json's iris: a blue iris there gives blue eyes."""
+    views, opt, maps = _inputs(ict_model, ict_model_dir, fitted, tmp_path)
+    out = tmp_path / "head"
+    assert _complete(run_cli, ict_model_dir, head_dir, views, opt, out).exit_code == 0
+    eyes = {}
+    for colour in ((0.05, 0.04, 0.03), (0.05, 0.12, 0.35)):
+        doc = artefacts.read_json(out / "head.json")
+        doc["iris"]["colour_linear"] = list(colour)
+        artefacts.write_json(out / "head.json", doc)
+        tex = tmp_path / f"tex{colour[2]}"
+        assert run_cli("head-textures", out, maps, "--out", tex, "--model", ict_model_dir,
+                       "--head-model", head_dir).exit_code == 0
+        eyes[colour[2]] = artefacts.read_image(tex / "textures" / "eyes_albedo.png")[..., :3].astype(float)
+    changed = np.abs(eyes[0.35] - eyes[0.03]).sum(-1) > 10
+    assert 0.001 < changed.mean() < 0.5                          # the iris, not the whole eyeball
+    assert (eyes[0.35][changed, 2] - eyes[0.03][changed, 2]).mean() > 20
+
+
+@pytest.mark.parametrize("problem", ["missing", "topology"])
 def test_bad_input_one_error_line(run_cli, ict_model, ict_model_dir, head_dir, fitted, tmp_path, problem):
     views, opt, maps = _inputs(ict_model, ict_model_dir, fitted, tmp_path)
     if problem == "missing":
         opt = tmp_path / "nothing"
-    elif problem == "topology":
-        artefacts.write_ply(opt / "mesh.ply", fitted[1][:1000], None)
     else:
-        artefacts.write_exr(maps / "normal.exr", np.zeros((32, 32, 3), np.float32))
+        artefacts.write_ply(opt / "mesh.ply", fitted[1][:1000], None)
     out = tmp_path / "head"
-    r = run_cli("complete-head", views, opt, maps, "--out", out, "--model", ict_model_dir, "--head-model", head_dir)
+    r = _complete(run_cli, ict_model_dir, head_dir, views, opt, out)
     assert r.exit_code == 2
     lines = [ln for ln in r.output.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error:")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("problem", ["no_head", "old_head", "no_iris", "map_size", "no_maps"])
+def test_head_textures_bad_input_one_error_line(run_cli, ict_model, ict_model_dir, head_dir, fitted, tmp_path, problem):
+    views, opt, maps = _inputs(ict_model, ict_model_dir, fitted, tmp_path)
+    head = tmp_path / "head"
+    assert _complete(run_cli, ict_model_dir, head_dir, views, opt, head).exit_code == 0
+    doc = artefacts.read_json(head / "head.json")
+    if problem == "no_head":
+        head = tmp_path / "nothing"
+    elif problem == "old_head":
+        artefacts.write_json(head / "head.json", {**doc, "format": "hifihead.head/1"})
+    elif problem == "no_iris":
+        artefacts.write_json(head / "head.json", {**doc, "iris": {"radius_mm": 6.0}})
+    elif problem == "map_size":
+        artefacts.write_exr(maps / "normal.exr", np.zeros((32, 32, 3), np.float32))
+    else:
+        (maps / "albedo.exr").unlink()
+    out = tmp_path / "head-textures"
+    r = run_cli("head-textures", head, maps, "--out", out, "--model", ict_model_dir, "--head-model", head_dir)
+    assert r.exit_code == 2
+    lines = [ln for ln in r.output.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.output
     assert not out.exists()
 
 
@@ -190,7 +243,7 @@ def test_views_without_iris_points_get_a_default_iris(run_cli, ict_model, ict_mo
     doc["views"][0]["landmarks"]["points2d"] = doc["views"][0]["landmarks"]["points2d"][:68]
     artefacts.write_json(views / "views.json", doc)
     out = tmp_path / "head"
-    r = run_cli("complete-head", views, opt, maps, "--out", out, "--model", ict_model_dir, "--head-model", head_dir)
+    r = _complete(run_cli, ict_model_dir, head_dir, views, opt, out)
     assert r.exit_code == 0, r.output
-    head = artefacts.read_json(out / "head.json", "hifihead.head/1")
+    head = artefacts.read_json(out / "head.json", "hifihead.head/2")
     assert head["notes"] and head["iris"]["radius_mm"] == 6.0

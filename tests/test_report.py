@@ -102,14 +102,14 @@ def test_embedded_viewer_shows_the_head_from_disk(ict_model_dir, tmp_path, run_c
     """With an export in the capture folder, the page opened from disk shows the head in its
     inlined three.js viewer: the viewer's background surrounds non-background pixels."""
     from hifihead.export import web
-    from test_export import make_ict_rig
+    from test_export import make_ict_rig, textures_of
 
     browser = shutil.which("chromium") or shutil.which("chromium-browser")
     if browser is None or web.missing_tools() is not None:
         missing_input("chromium or three.js not installed (./run.sh setup installs them)")
     cap = _capture(tmp_path / "demo")
     rig = make_ict_rig(ict_model_dir, tmp_path / "rig", size=32)
-    assert run_cli("export", rig, "--out", cap / "export").exit_code == 0
+    assert run_cli("export", rig, "--textures", textures_of(rig), "--out", cap / "export").exit_code == 0
     assert run_cli("report", cap, "--out", cap / "report").exit_code == 0
     shot = tmp_path / "page.png"
     subprocess.run([browser, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",

@@ -31,28 +31,21 @@ def model(model_dir):
 
 
 def write_head(folder: Path, vertices: np.ndarray, model, pivot: bool = True) -> Path:
-    """A complete-head folder as the contract describes it (head.json, head.ply, 4x4 px
-    textures), for a head of the model topology. Eye centres: sphere fits of the eyeballs."""
+    """A complete-head folder as its schema describes it (head.json, head.ply), for a head of
+    the model topology. Eye centres: sphere fits of the eyeballs."""
     folder.mkdir(parents=True, exist_ok=True)
-    (folder / "textures").mkdir(exist_ok=True)
     anat = anatomy(model)
     artefacts.write_ply(folder / "head.ply", vertices, model.triangles)
-    materials = []
-    for name, tile, parts in (("skin", 0, ["face", "head_neck"]), ("teeth", 3, ["teeth"])):
-        for kind in ("albedo", "normal"):
-            artefacts.write_image(folder / f"textures/tile{tile}_{kind}.png", np.full((4, 4, 3), 128, np.uint8))
-        materials.append({"name": name, "parts": parts, "tile": tile, "albedo": f"textures/tile{tile}_albedo.png",
-                          "normal": f"textures/tile{tile}_normal.png", "alpha": "OPAQUE"})
     eye = {}
     for side in ("left", "right"):
         c, r = measures.sphere_fit(vertices[anat.eyeball[side]])
         eye[f"eyeball_{side}"] = {"centre": c.tolist(), "radius_m": r, "transform": np.eye(4).ravel().tolist()}
     teeth = {"transform": np.eye(4).ravel().tolist(), "pivot": build.derive_pivot(model, anat, vertices).tolist()}
-    doc = {"format": "hifihead.head/1", "model": "models/ict", "identity": [],
+    doc = {"format": "hifihead.head/2", "model": "models/ict", "identity": [],
            "reference": {"group": "front", "frame": 0, "camera": "upright",
                          "model_to_camera": np.eye(4).ravel().tolist()},
            "parts": {**eye, "teeth_upper": teeth, "teeth_lower": teeth if pivot else {"transform": teeth["transform"]}},
-           "iris": {"colour_linear": [0.1, 0.08, 0.05], "radius_mm": 6.0}, "materials": materials,
+           "iris": {"colour_linear": [0.1, 0.08, 0.05], "radius_mm": 6.0, "angular_radius_deg": 30.0},
            "metrics": {"face_change_mm": 0.0, "seam_angle_deg_max": 0.0,
                        "eye_penetration_mm": {"neutral": 0.0, "blink": 0.0}, "teeth_outside_lips": 0},
            "timings": {}}
@@ -177,15 +170,14 @@ def test_stage_writes_the_folder(model, model_dir, tmp_path):
     head = write_head(tmp_path / "head", far_head(model, 5, 2.0), model, pivot=False)
     out = tmp_path / "rig"
     doc = run(head, out, model_dir)
-    assert sorted(p.name for p in out.iterdir()) == ["neutral.ply", "rig.json", "targets.npy", "textures"]
+    assert sorted(p.name for p in out.iterdir()) == ["neutral.ply", "rig.json", "targets.npy"]
     t = np.load(out / "targets.npy")
     assert t.shape == (52, model.n_vertices, 3) and t.dtype == np.float32
     assert doc["targets"] == list(arkit.ARKIT_NAMES) and len(doc["name_table"]) == 52
     assert any("no jaw pivot" in n for n in doc["notes"])
-    assert doc["materials"][0]["albedo"] == "textures/tile0_albedo.png" and (out / "textures/tile0_albedo.png").is_file()
     n = artefacts.read_ply(out / "neutral.ply")
     assert len(n["vertices"]) == model.n_vertices and len(n["faces"]) == len(model.triangles)
-    artefacts.read_json(out / "rig.json", "hifihead.rig/1")
+    artefacts.read_json(out / "rig.json", "hifihead.rig/2")
 
 
 def test_bad_input_one_error_line_nothing_written(model, model_dir, tmp_path, run_cli):

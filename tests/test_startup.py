@@ -16,7 +16,7 @@ import pytest
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash")
 STAGES = ("ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps", "complete_head",
-          "rig", "hair", "export")
+          "rig", "hair", "head_textures", "export")
 
 
 def _loaded_after(code: str) -> list[str]:
@@ -37,6 +37,7 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.frames.pipeline", ("open3d", "torch")),       # select-frames: umeyama, not the ICP surface
     ("hifihead.texture.pipeline", ("open3d", "torch")),
     ("hifihead.head.pipeline", ("open3d", "torch")),
+    ("hifihead.head.texturing", ("open3d", "torch")),
 ])
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
     loaded = _loaded_after(f"import {module}")

@@ -30,6 +30,7 @@ STAGES = {
     "complete-head": ("complete_head", "complete_head"),
     "rig": ("rig", "rig"),
     "hair": ("hair", "hair"),
+    "head-textures": ("head_textures", "head_textures"),
     "export": ("export", "export"),
     "report": ("report", "report"),
     "baseline": ("baseline", "baseline"),
@@ -128,8 +129,9 @@ def _one_line(e: BaseException, ctx: click.Context) -> str:
 def cli() -> None:
     """High-fidelity riggable 3D heads from RGB-D selfies.
 
-    Pipeline: ingest -> select-frames -> fit-init -> optimize -> regional-fit -> refine-maps
-    -> complete-head -> rig -> export. Each stage reads and writes files (PLY in metres, EXR, PNG, JSON)
+    Pipeline: ingest -> select-frames -> fit-init -> optimize, then regional-fit -> refine-maps
+    beside complete-head -> rig and hair; head-textures (the face maps on the completed head)
+    -> export. Each stage reads and writes files (PLY in metres, EXR, PNG, JSON)
     and runs on its own; the Snakefile chains them.
     """
 

@@ -73,7 +73,7 @@ def triangle_materials(rig: Rig) -> np.ndarray:
             of_tile = [i for i, m in enumerate(rig.materials) if m.tile == t]
             choice = exact or (of_tile if len(of_tile) == 1 else [])
             if not choice:
-                raise InputError(rig.root / "rig.json", f"no material for part {p_name!r} in UV tile {t}")
+                raise InputError(rig.textures / "textures.json", f"no material for part {p_name!r} in UV tile {t}")
             out[sel & (tile == t)] = choice[0]
     return out
 

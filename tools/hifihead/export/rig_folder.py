@@ -1,5 +1,6 @@
-"""Reading a rig folder (``hifihead rig``) and an optional hair folder (``hifihead hair``)
-for export, with every check done before anything is written."""
+"""Reading a rig folder (``hifihead rig``) with its textures folder (``hifihead
+head-textures``) and an optional hair folder (``hifihead hair``) for export, with every check
+done before anything is written."""
 
 from __future__ import annotations
 
@@ -14,14 +15,15 @@ from ..errors import InputError
 from ..model import package
 from ..schemas import schema_path, validate_format
 
-RIG_FORMAT = "hifihead.rig/1"
+RIG_FORMAT = "hifihead.rig/2"
+TEXTURES_FORMAT = "hifihead.head-textures/1"
 HAIR_FORMAT = "hifihead.hair/1"
 ALPHA_MODES = ("OPAQUE", "MASK", "BLEND")
 
 
 @dataclass
 class Material:
-    """One material of the rig: the parts it covers in one UDIM tile, its maps (absolute
+    """One material of the head: the parts it covers in one UDIM tile, its maps (absolute
     paths; normal may be None) and how alpha is used."""
 
     name: str
@@ -34,9 +36,11 @@ class Material:
 
 @dataclass
 class Rig:
-    """A loaded rig: the neutral head and its morph targets, on the model's topology."""
+    """A loaded rig: the neutral head and its morph targets, on the model's topology, with
+    the materials of its textures folder."""
 
     root: Path
+    textures: Path               # the head-textures folder the materials' maps are in
     doc: dict[str, Any]
     neutral: np.ndarray          # (N, 3) float32, model coordinates, metres
     targets: np.ndarray          # (K, N, 3) float32 offsets from neutral at weight 1
@@ -71,14 +75,16 @@ def _read_doc(path: Path, format_name: str, keys: tuple[str, ...]) -> dict[str, 
     return doc
 
 
-def _materials(root: Path, docs: list[dict[str, Any]], part_names: list[str]) -> list[Material]:
+def _materials(doc_path: Path, docs: list[dict[str, Any]], part_names: list[str]) -> list[Material]:
+    """The materials listed in ``doc_path`` (maps relative to its folder), checked."""
+    root = doc_path.parent
     out = []
     for m in docs:
         if not isinstance(m, dict) or not {"name", "parts", "tile", "albedo"} <= set(m):
-            raise InputError(root / "rig.json", "each material needs name, parts, tile and albedo")
+            raise InputError(doc_path, "each material needs name, parts, tile and albedo")
         unknown = sorted(set(m["parts"]) - set(part_names))
         if unknown:
-            raise InputError(root / "rig.json", f"material {m['name']!r} names unknown parts {unknown}")
+            raise InputError(doc_path, f"material {m['name']!r} names unknown parts {unknown}")
         maps = {}
         for key in ("albedo", "normal"):
             if m.get(key) is None:
@@ -92,21 +98,24 @@ def _materials(root: Path, docs: list[dict[str, Any]], part_names: list[str]) ->
                     raise InputError(path, "texture is not a PNG file")
             maps[key] = path
         if maps["albedo"] is None:
-            raise InputError(root / "rig.json", f"material {m['name']!r} has no albedo texture")
+            raise InputError(doc_path, f"material {m['name']!r} has no albedo texture")
         alpha = m.get("alpha", "OPAQUE")
         if alpha not in ALPHA_MODES:
-            raise InputError(root / "rig.json", f"material {m['name']!r}: alpha must be one of {ALPHA_MODES}")
+            raise InputError(doc_path, f"material {m['name']!r}: alpha must be one of {ALPHA_MODES}")
         out.append(Material(m["name"], list(m["parts"]), int(m["tile"]), maps["albedo"], maps["normal"], alpha))
     return out
 
 
-def load_rig(root: str | Path, model_dir: str | Path | None = None) -> Rig:
-    """Load and check a rig folder. The topology (UVs, parts) comes from the model package
+def load_rig(root: str | Path, textures: str | Path, model_dir: str | Path | None = None) -> Rig:
+    """Load and check a rig folder and its textures folder (head-textures: textures.json's
+    materials and their maps). The topology (UVs, parts) comes from the model package
     named in rig.json unless ``model_dir`` is given. InputError on anything inconsistent."""
-    root = Path(root)
-    if not root.is_dir():
-        raise InputError(root, "rig folder not found")
-    doc = _read_doc(root / "rig.json", RIG_FORMAT, ("model", "targets", "materials", "reference"))
+    root, textures = Path(root), Path(textures)
+    for d, what in ((root, "rig"), (textures, "textures (head-textures)")):
+        if not d.is_dir():
+            raise InputError(d, f"{what} folder not found")
+    doc = _read_doc(root / "rig.json", RIG_FORMAT, ("model", "targets", "reference"))
+    tex_doc = _read_doc(textures / "textures.json", TEXTURES_FORMAT, ("materials",))
     ref = doc["reference"]
     m2c = ref.get("model_to_camera") if isinstance(ref, dict) else None
     if not isinstance(m2c, list) or len(m2c) != 16 or "frame" not in ref:
@@ -132,8 +141,8 @@ def load_rig(root: str | Path, model_dir: str | Path | None = None) -> Rig:
     targets = np.asarray(targets, np.float32)
     if not np.isfinite(targets).all() or not np.isfinite(neutral).all():
         raise InputError(root, "neutral.ply or targets.npy holds non-finite values")
-    materials = _materials(root, doc["materials"], model.part_names)
-    return Rig(root, doc, neutral, targets, names, model, materials)
+    materials = _materials(textures / "textures.json", tex_doc["materials"], model.part_names)
+    return Rig(root, textures, doc, neutral, targets, names, model, materials)
 
 
 def load_hair(root: str | Path) -> Hair:

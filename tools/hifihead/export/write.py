@@ -32,11 +32,12 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.-]", "_", name)
 
 
-def export(rig_dir: Path, out: Path, hair_dir: Path | None = None, model_dir: Path | None = None) -> dict:
-    """Load and check the rig (and hair) folder, then write the export folder ``out``;
-    returns head.json's document. InputError before anything is written on bad input."""
+def export(rig_dir: Path, textures_dir: Path, out: Path, hair_dir: Path | None = None,
+           model_dir: Path | None = None) -> dict:
+    """Load and check the rig, textures (and hair) folders, then write the export folder
+    ``out``; returns head.json's document. InputError before anything is written on bad input."""
     t0 = time.perf_counter()
-    rig = load_rig(rig_dir, model_dir)
+    rig = load_rig(rig_dir, textures_dir, model_dir)
     hair = load_hair(hair_dir) if hair_dir is not None else None
     notes = []
     if hair is not None and not len(hair.triangles):
@@ -57,7 +58,7 @@ def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 
     t_glb = time.perf_counter()
     with artefacts.atomic_dir(out) as tmp:
         (tmp / "head.glb").write_bytes(glb)
-        # OBJ/MTL: the maps beside it under textures/ (hard links to the rig's when possible)
+        # OBJ/MTL: the maps beside it under textures/ (hard links to head-textures' when possible)
         used = sorted({p.material for m in meshes for p in m.primitives})
         names = {i: _safe(rig.materials[i].name) for i in used}
         maps, mtl = [], []
@@ -84,7 +85,8 @@ def write_export(rig: Rig, out: Path, hair: Hair | None = None, load_s: float = 
         t_files = time.perf_counter()
         ref = rig.doc["reference"]
         doc = {
-            "rig": str(rig.root), "hair": str(hair.root) if hair is not None else (str(hair_dir) if hair_dir else None),
+            "rig": str(rig.root), "textures": str(rig.textures),
+            "hair": str(hair.root) if hair is not None else (str(hair_dir) if hair_dir else None),
             "units": "m", "frame": "model: x = subject's left, y up, z out of the face (glTF's frame)",
             "files": {"glb": "head.glb", "obj": "head.obj", "mtl": "head.mtl", "maps": maps,
                       "viewer": "viewer.html", "viewer_support": viewer_files[1:]},

@@ -30,9 +30,10 @@ STAGES = (
     StageSpec("optimize", "optimize", "optimize.json", ("overlays/*.png", "renders/*.png", "albedo.png", "losses.png")),
     StageSpec("regional-fit", "regional-fit", "regional-fit.json", ("delit_512.png", "albedo_2048.png", "normal_2048.png")),
     StageSpec("refine-maps", "refine-maps", "refine-maps.json", ("albedo.png", "normal.png")),
-    StageSpec("complete-head", "head", "head.json", ("preview*.png", "textures/tile0_albedo.png", "textures/tile1_albedo.png")),
+    StageSpec("complete-head", "head", "head.json", ("preview*.png",)),
     StageSpec("rig", "rig", "rig.json", ("preview*.png",)),
     StageSpec("hair", "hair", "hair.json", ("preview*.png", "mask*.png", "hair_albedo.png")),
+    StageSpec("head-textures", "head-textures", "textures.json", ("textures/tile0_albedo.png", "textures/tile1_albedo.png")),
     StageSpec("export", "export", "head.json", ("*.png",)),
     StageSpec("score", "score", "geometry-score.json", ("error_map.png",)),
 )

@@ -1,14 +1,12 @@
 """``hifihead rig``: read a completed head folder, build its ARKit rig, measure it, write it.
 
-Output folder (format in /work/contract.md "rig"): rig.json (``hifihead.rig/1``),
-neutral.ply (= head.ply), targets.npy (52, N, 3) float32, textures/ (the head's, hard-linked
-or copied).
+Output folder (``data_schema/rig.v2.schema.json``): rig.json (``hifihead.rig/2``),
+neutral.ply (= head.ply), targets.npy (52, N, 3) float32. The textures are head-textures'
+(the export joins them), so the rig runs beside regional-fit and refine-maps.
 """
 
 from __future__ import annotations
 
-import os
-import shutil
 import time
 from pathlib import Path
 
@@ -23,8 +21,8 @@ from .build import build
 from .evaluate import rig_metrics
 from .measures import sphere_fit
 
-FORMAT = "hifihead.rig/1"
-HEAD_FORMAT = "hifihead.head/1"
+FORMAT = "hifihead.rig/2"
+HEAD_FORMAT = "hifihead.head/2"
 # Chosen by scripts/eval_rig.py (docs/rig.md): see the numbers there.
 DEFAULT_METHOD = "additive"
 
@@ -39,15 +37,14 @@ def _vec(doc: dict, *keys) -> np.ndarray | None:
 
 
 def read_head(head_dir: Path, n_vertices: int) -> tuple[dict, np.ndarray]:
-    """head.json (checked: format, reference, materials) and head.ply's vertices (n_vertices, 3)."""
+    """head.json (checked: format, reference) and head.ply's vertices (n_vertices, 3)."""
     if not head_dir.is_dir():
         raise InputError(head_dir, "head folder not found (run 'hifihead complete-head' first)")
     doc = artefacts.read_json(head_dir / "head.json")
     if doc.get("format") != HEAD_FORMAT:
         raise InputError(head_dir / "head.json", f"format is {doc.get('format')!r}, expected {HEAD_FORMAT!r}")
-    for key in ("reference", "materials"):
-        if key not in doc:
-            raise InputError(head_dir / "head.json", f"no '{key}'")
+    if "reference" not in doc:
+        raise InputError(head_dir / "head.json", "no 'reference'")
     v = artefacts.read_ply(head_dir / "head.ply")["vertices"].astype(np.float64)
     if len(v) != n_vertices:
         raise InputError(head_dir / "head.ply", f"{len(v)} vertices; the model topology has {n_vertices}")
@@ -64,31 +61,6 @@ def check_model(model: package.MorphableModel, model_dir: Path) -> None:
         raise InputError(model_dir, f"model has no expression shapes {missing[:4]}: not ICT's topology")
     if not {"teeth", "gums_tongue", "eyeball_left", "eyeball_right", "face"} <= set(model.part_names):
         raise InputError(model_dir, "model lacks the eye, teeth or gums parts of ICT's topology")
-
-
-def _textures(head_dir: Path, tmp: Path, materials: list[dict]) -> list[dict]:
-    """Hard-link (else copy) every texture the materials use into tmp/textures/; the
-    materials with their paths rewritten to this folder."""
-    (tmp / "textures").mkdir()
-    out = []
-    for mat in materials:
-        mat = dict(mat)
-        for key in ("albedo", "normal"):
-            rel = mat.get(key)
-            if not rel:
-                continue
-            src = head_dir / rel
-            if not src.is_file():
-                raise InputError(src, f"texture of material {mat.get('name')!r} not found")
-            dst = tmp / "textures" / src.name
-            if not dst.exists():
-                try:
-                    os.link(src, dst)
-                except OSError:
-                    shutil.copyfile(src, dst)
-            mat[key] = f"textures/{src.name}"
-        out.append(mat)
-    return out
 
 
 def run(head_dir: Path, out: Path, model_dir: Path, method: str = DEFAULT_METHOD) -> dict:
@@ -116,7 +88,6 @@ def run(head_dir: Path, out: Path, model_dir: Path, method: str = DEFAULT_METHOD
 
     t = time.perf_counter()
     with artefacts.atomic_dir(out) as tmp:
-        materials = _textures(Path(head_dir), tmp, doc["materials"])
         artefacts.write_ply(tmp / "neutral.ply", neutral, model.triangles)
         np.save(tmp / "targets.npy", rig.targets)
         timings["write_s"] = time.perf_counter() - t
@@ -128,8 +99,8 @@ def run(head_dir: Path, out: Path, model_dir: Path, method: str = DEFAULT_METHOD
             "eye_centres": {s: centres[s].tolist() for s in SIDES},
             "gaze_deg": rig.gaze_deg,
             "jaw_pivot": rig.jaw_pivot.tolist(), "jaw_pivot_source": rig.jaw_pivot_source,
-            "reference": doc["reference"], "materials": materials,
-            "files": {"neutral": "neutral.ply", "targets": "targets.npy", "textures": "textures/"},
+            "reference": doc["reference"],
+            "files": {"neutral": "neutral.ply", "targets": "targets.npy"},
             "metrics": metrics, "notes": rig.notes, "timings": timings,
         }
         artefacts.write_json(tmp / "rig.json", rdoc, FORMAT)

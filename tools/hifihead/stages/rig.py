@@ -16,20 +16,21 @@ import click
               show_default=True, help="How ICT's shapes reach this head (docs/rig.md: chosen by measurement).")
 def rig(head: Path, out: Path, model_dir: Path, method: str) -> None:
     """Transfer ICT's FACS expression shapes to the completed head in HEAD (a complete-head
-    folder: head.json, head.ply, textures/) as the 52 ARKit blendshapes, in ARKit's order
+    folder: head.json, head.ply) as the 52 ARKit blendshapes, in ARKit's order
     (eyeBlinkLeft ... tongueOut): browInnerUp and cheekPuff merged from ICT's halves,
     tongueOut authored from the tongue, eyeLook* rotating the eyeballs, jaw shapes moving
     lower teeth, gums and tongue rigidly about the jaw pivot. Output folder DIR (atomic):
 
     \b
       rig.json     method, the 52 target names, name table (ARKit -> ICT source, how),
-                   eye centres, gaze angles, jaw pivot, reference and materials of the
-                   head, metrics (lid gap at eyeBlink, lip gap at mouthClose, eyelid
+                   eye centres, gaze angles, jaw pivot, the head's reference (front)
+                   frame, metrics (lid gap at eyeBlink, lip gap at mouthClose, eyelid
                    penetration, self-intersections at the extremes), timings
-                   (schema data_schema/rig.v1.schema.json)
+                   (schema data_schema/rig.v2.schema.json)
       neutral.ply  the neutral head (= head.ply), model coordinates, metres
       targets.npy  (52, N, 3) float32 offsets from neutral at weight 1, metres
-      textures/    the head's textures (hard links, else copies)
+
+    The textures are not the rig's: 'hifihead export' takes them from head-textures.
     """
     from ..rig.pipeline import run
 
