@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from conftest import REPO
+
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash")
 STAGES = ("ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps", "complete_head",
@@ -41,6 +43,22 @@ def test_stage_modules_import_no_heavy_library():
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
     loaded = _loaded_after(f"import {module}")
     assert not set(absent) & set(loaded), loaded
+
+
+def test_rig_stage_runs_without_open3d(request, tmp_path):
+    # the rig's measures (lid and lip gaps, penetration, crossing edges) are numpy
+    # (hifihead.geometry, render.zbuffer): importing Open3D was a fifth of the stage
+    built = REPO / "models" / "ict"
+    model_dir = built if (built / "model.json").is_file() else request.getfixturevalue("ict_model_dir")
+    head, out = tmp_path / "head", tmp_path / "rig"
+    code = (f"from pathlib import Path\nfrom hifihead import artefacts\nfrom hifihead.model import package\n"
+            f"from hifihead.rig.pipeline import run\nm = package.load(Path({str(model_dir)!r}))\n"
+            f"head = Path({str(head)!r})\nhead.mkdir()\nartefacts.write_ply(head / 'head.ply', m.mean, m.triangles)\n"
+            f"(head / 'head.json').write_text('{{\"format\": \"hifihead.head/1\", \"reference\": {{}}, \"materials\": []}}')\n"
+            f"doc = run(head, Path({str(out)!r}), Path({str(model_dir)!r}))\n"
+            f"assert doc['metrics']['self_intersections']['neutral']")
+    loaded = _loaded_after(code)
+    assert "open3d" not in loaded and (out / "rig.json").is_file(), loaded
 
 
 def test_hair_shading_needs_no_torch():

@@ -142,7 +142,8 @@ def _radius_classes(r: np.ndarray) -> list[np.ndarray]:
 
 
 def triangle_balls(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Balls that hold the triangles: centroids (F, 3) and radii (F,) (farthest corner)."""
+    """Balls that hold the triangles: centroids (F, 3) and radii (F,) (the farthest corner,
+    a hair more, so that rounding never drops a pair that touches at a corner)."""
     corners = np.asarray(vertices, np.float64)[np.asarray(triangles, np.int64)]     # (F, 3, 3)
     centre = corners.mean(1)
-    return centre, np.linalg.norm(corners - centre[:, None], axis=2).max(1)
+    return centre, np.linalg.norm(corners - centre[:, None], axis=2).max(1) * (1 + 1e-9)

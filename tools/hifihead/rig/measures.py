@@ -158,7 +158,7 @@ def _crossing_edges(v: np.ndarray, edges: np.ndarray, triangles: np.ndarray) -> 
     second, lies strictly between the ends."""
     p, q = v[edges[:, 0]], v[edges[:, 1]]
     centre, radius = triangle_balls(v, triangles)
-    e, f = overlapping_balls(0.5 * (p + q), 0.5 * np.linalg.norm(q - p, axis=1), centre, radius)
+    e, f = overlapping_balls(0.5 * (p + q), (0.5 + 1e-9) * np.linalg.norm(q - p, axis=1), centre, radius)
     t = _first_hits(p, q - p, v, triangles, e, f)     # t in edge lengths
     # a hit at an end point is a shared corner or a touch, not a crossing
     return int(((t > 1e-3) & (t < 1 - 1e-3)).sum())
