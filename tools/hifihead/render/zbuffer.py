@@ -101,12 +101,13 @@ def orthographic_depth(xy: np.ndarray, triangles: np.ndarray, width: int, height
     # by the barycentric edge functions)
     g = np.einsum("fk,fkc->fc", np.asarray(depth, np.float64)[tri[ids]], e)
     row_t, dy, c0, n = _row_spans(e, lo, hi, widen=0.0)
-    row, dx = _expand(c0, n)
-    if len(row):
+    if len(row_t):
+        # per span: its first pixel's index and depth, and the depth step along the row
         slope = g[row_t, 0]
-        offset = g[row_t, 1] * dy + g[row_t, 2]
-        start = (lo[row_t, 1] + dy) * width + lo[row_t, 0]
-        np.minimum.at(zbuf, start[row] + dx, slope[row] * dx + offset[row])
+        first = g[row_t, 1] * dy + g[row_t, 2] + slope * c0
+        pix0 = (lo[row_t, 1] + dy) * width + lo[row_t, 0] + c0
+        row, i = _expand(np.zeros(len(n), np.int64), n)
+        np.minimum.at(zbuf, pix0[row] + i, first[row] + slope[row] * i)
     return zbuf.reshape(height, width)
 
 
@@ -138,15 +139,16 @@ def _row_spans(e: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     """Per row of each triangle's box [lo, hi] (F, 2): the columns where all three edge
     functions e (F, 3, 3) are >= -EDGE_TOL, clipped to the box; with ``widen`` > 0 a
     superset for a float32 test of the same functions: ``widen`` pixels wider each side,
-    and edges within 1e-5 of horizontal bound nothing. Returns (triangle (R,), dy (R,), first dx (R,), count (R,)) of the
-    rows with pixels, triangle by triangle, top to bottom."""
+    and edges within 1e-5 of horizontal bound nothing. Returns (triangle (R,), dy (R,),
+    first dx (R,), count (R,)) of the rows with pixels, triangle by triangle, top to bottom."""
     row_t, dy = _expand(np.zeros(len(e), np.int64), hi[:, 1] - lo[:, 1] + 1)
     x_lo = np.zeros(len(dy))
-    x_hi = (hi[row_t, 0] - lo[row_t, 0]).astype(np.float64)
+    x_hi = (hi[:, 0] - lo[:, 0]).astype(np.float64)[row_t]
     empty = np.zeros(len(dy), bool)
+    ec = np.ascontiguousarray(e.transpose(1, 2, 0))           # (corner, coefficient, F)
     for k in range(3):
-        a = e[row_t, k, 0]
-        b = e[row_t, k, 1] * dy + e[row_t, k, 2] + EDGE_TOL       # inside: a dx + b >= 0
+        a = ec[k, 0][row_t]
+        b = ec[k, 1][row_t] * dy + ec[k, 2][row_t] + EDGE_TOL     # inside: a dx + b >= 0
         if widen:       # a nearly horizontal edge: the test's rounding decides, so it bounds nothing
             a = np.where(np.abs(a) < 1e-5, 0.0, a)
         else:
@@ -162,7 +164,7 @@ def _row_spans(e: np.ndarray, lo: np.ndarray, hi: np.ndarray,
 
 
 def _expand(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For runs (start (R,), count (R,)): each element's run (M,) and value start + i (M,)."""
+    """For runs (start (R,), count (R,)): each element's run (M,) and value start + i (M,),
+    i = 0 .. count - 1 within its run."""
     run = np.repeat(np.arange(len(count)), count)
-    offset = np.arange(len(run)) - np.repeat(np.cumsum(count) - count, count)
-    return run, start[run] + offset
+    return run, np.arange(len(run)) + (start - (np.cumsum(count) - count))[run]
