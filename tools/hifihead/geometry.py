@@ -144,6 +144,10 @@ def _radius_classes(r: np.ndarray) -> list[np.ndarray]:
 def triangle_balls(vertices: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Balls that hold the triangles: centroids (F, 3) and radii (F,) (the farthest corner,
     a hair more, so that rounding never drops a pair that touches at a corner)."""
-    corners = np.asarray(vertices, np.float64)[np.asarray(triangles, np.int64)]     # (F, 3, 3)
-    centre = corners.mean(1)
-    return centre, np.linalg.norm(corners - centre[:, None], axis=2).max(1) * (1 + 1e-9)
+    v = np.asarray(vertices, np.float64)
+    t = np.asarray(triangles, np.int64)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    centre = (a + b + c) / 3
+    r2 = np.maximum(np.maximum(_dot(*[_cols(a - centre)] * 2), _dot(*[_cols(b - centre)] * 2)),
+                    _dot(*[_cols(c - centre)] * 2))
+    return centre, np.sqrt(r2) * (1 + 1e-9)

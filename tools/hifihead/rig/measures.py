@@ -48,13 +48,11 @@ def _central_hits(centre: np.ndarray, targets: np.ndarray, vertices: np.ndarray,
     triangle, inf where none is hit. Candidate pairs: the ray's direction in the cone from
     the centre that holds the triangle (a cap on the unit sphere; all rays for a triangle
     that spans 90 degrees or more, whose cap would not be convex)."""
-    d = targets - centre
-    d = d / np.linalg.norm(d, axis=1)[:, None]
-    u = vertices[triangles] - centre                     # (F, 3, 3)
-    u /= np.linalg.norm(u, axis=2)[..., None]
-    axis = u.sum(1)
-    axis /= np.maximum(np.linalg.norm(axis, axis=1), 1e-300)[:, None]
-    chord = np.linalg.norm(u - axis[:, None], axis=2).max(1)
+    unit = lambda x: x / np.maximum(np.sqrt(np.einsum("ij,ij->i", x, x)), 1e-300)[:, None]  # noqa: E731
+    d = unit(targets - centre)
+    u = [unit(vertices[triangles[:, k]] - centre) for k in range(3)]      # the corners' directions
+    axis = unit(u[0] + u[1] + u[2])
+    chord = np.sqrt(np.max([np.einsum("ij,ij->i", x - axis, x - axis) for x in u], axis=0))
     wide = np.flatnonzero(~(chord < 1.4))                # sqrt(2): a 90-degree cap
     narrow = np.flatnonzero(chord < 1.4)
     ray, tri = overlapping_balls(d, np.zeros(len(d)), axis[narrow], chord[narrow] + 1e-9)
