@@ -139,8 +139,10 @@ def _row_spans(e: np.ndarray, lo: np.ndarray, hi: np.ndarray,
     """Per row of each triangle's box [lo, hi] (F, 2): the columns where all three edge
     functions e (F, 3, 3) are >= -EDGE_TOL, clipped to the box; with ``widen`` > 0 a
     superset for a float32 test of the same functions: ``widen`` pixels wider each side,
-    and edges within 1e-5 of horizontal bound nothing. Returns (triangle (R,), dy (R,),
-    first dx (R,), count (R,)) of the rows with pixels, triangle by triangle, top to bottom."""
+    and a nearly horizontal edge (its weight changing < 1e-3 per pixel along the row: the
+    float32 test's rounding could move its crossing by pixels) bounds nothing. Returns
+    (triangle (R,), dy (R,), first dx (R,), count (R,)) of the rows with pixels, triangle by
+    triangle, top to bottom."""
     row_t, dy = _expand(np.zeros(len(e), np.int64), hi[:, 1] - lo[:, 1] + 1)
     x_lo = np.zeros(len(dy))
     x_hi = (hi[:, 0] - lo[:, 0]).astype(np.float64)[row_t]
@@ -150,7 +152,7 @@ def _row_spans(e: np.ndarray, lo: np.ndarray, hi: np.ndarray,
         a = ec[k, 0][row_t]
         b = ec[k, 1][row_t] * dy + ec[k, 2][row_t] + EDGE_TOL     # inside: a dx + b >= 0
         if widen:       # a nearly horizontal edge: the test's rounding decides, so it bounds nothing
-            a = np.where(np.abs(a) < 1e-5, 0.0, a)
+            a = np.where(np.abs(a) < 1e-3, 0.0, a)
         else:
             empty |= (a == 0) & (b < 0)
         with np.errstate(divide="ignore", invalid="ignore"):
