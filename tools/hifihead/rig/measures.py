@@ -66,6 +66,8 @@ def _distances(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) 
     triangles whose ball reaches within the distance to the nearest corner."""
     from scipy.spatial import cKDTree
 
+    if not len(triangles):
+        return np.full(len(points), np.inf)
     used = np.unique(triangles)
     bound = cKDTree(vertices[used]).query(points)[0]
     centre, radius = triangle_balls(vertices, triangles)
