@@ -82,9 +82,9 @@ def test_off_image_behind_camera_and_nan_vertices_do_not_crash(ict_model):
     assert r.mask[1].any()
 
 
-def test_row_bands_do_not_change_the_picture(ict_model):
-    # vertices are projected once per view and triangles culled per band: any banding, and
-    # triangles that cross the near plane, hold NaN or lie far off the image, give one answer
+def test_views_are_drawn_alone_and_bad_corners_not_at_all(ict_model):
+    # a batch gives each view's own picture; a triangle with a corner behind the near plane or
+    # NaN is never seen, one far off the image only where it covers it
     V, tris = _camera_mesh(ict_model, z=0.08)
     V = V.copy()
     V[:50] = np.nan
@@ -92,10 +92,15 @@ def test_row_bands_do_not_change_the_picture(ict_model):
     V[100:200, 1] += 5.0
     Vb = np.stack([V, V + [0.0, 0.0, 0.4]])
     intr = np.array([[500.0, 500.0, 49.5, 49.5], [400.0, 420.0, 52.0, 47.0]])
-    ref = D.rasterize(Vb, tris, intr, 100, 100, bands=1)
+    ref = D.rasterize(Vb, tris, intr, 100, 100)
     assert (ref[1] >= 0).sum() > 1000
-    for bands in (2, 7, 8, 100, 1000):
-        np.testing.assert_array_equal(D.rasterize(Vb, tris, intr, 100, 100, bands=bands), ref)
+    for b in range(2):
+        np.testing.assert_array_equal(D.rasterize(Vb[b:b + 1], tris, intr[b:b + 1], 100, 100)[0], ref[b])
+    # view 0: corners 0-49 NaN, 50-99 behind the camera; view 1 (0.4 m further): only the NaN
+    for b, first_good in ((0, 100), (1, 50)):
+        bad = np.flatnonzero((tris < first_good).any(axis=1))
+        assert not np.isin(ref[b], bad).any()
+    assert np.isin(ref[1], np.flatnonzero(((tris >= 50) & (tris < 100)).any(axis=1))).any()
 
 
 def test_ambient_shading_is_the_albedo_and_texture_convention():

@@ -40,6 +40,7 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.texture.pipeline", ("open3d", "torch")),
     ("hifihead.head.pipeline", ("open3d", "torch")),
     ("hifihead.head.texturing", ("open3d", "torch")),
+    ("hifihead.fitting.optimize", ("numba",)),               # its visibility is render.zbuffer's
 ])
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
     loaded = _loaded_after(f"import {module}")

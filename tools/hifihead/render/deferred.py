@@ -1,9 +1,9 @@
-"""A differentiable deferred renderer for CPU (numba visibility + torch shading), CUDA-ready.
+"""A differentiable deferred renderer for CPU (numpy visibility + torch shading), CUDA-ready.
 
 Two passes, as measured in ../shared/notes/offline-models-and-tools.md:
 
-1. ``rasterize``: a numba z-buffer, not differentiable, gives the triangle id seen by every
-   pixel (-1 = background) for B views at once. Triangles with a vertex behind the near plane
+1. ``rasterize``: a z-buffer (``render.zbuffer``), not differentiable, gives the triangle id
+   seen by every pixel (-1 = background) for B views. Triangles with a vertex behind the near plane
    are skipped and bounding boxes are clipped to the image, so vertices projecting anywhere
    (off-image, behind the camera, NaN) never crash it.
 2. ``fragments``: for the covered pixels only, the pixel ray is intersected with its triangle
@@ -22,101 +22,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import torch
 
 from .sh import C0 as _C0, C1 as _C1, C2 as _C2, C3 as _C3, C4 as _C4
+from .zbuffer import rasterize as _zbuffer
 
 NEAR = 1e-3   # metres; triangles with a vertex closer than this (or behind) are not drawn
 
-# numba's OpenMP layer leaves its threads spinning after each parallel call; they then compete
-# with torch for the cores: measured here, the torch forward+backward after every z-buffer
-# call ran 4x slower (0.85 + 1.2 s vs 0.07 + 0.08 s per 4-view step). The workqueue layer
-# parks its threads. It must be chosen before numba starts its first parallel region.
-if numba.config.THREADING_LAYER == "default":
-    numba.config.THREADING_LAYER = "workqueue"
-
-
-# --- visibility (numba) ---------------------------------------------------------------------
-
-@numba.njit(parallel=True, cache=True)
-def _project(verts, tris, intr, xy, rows):
-    """Screen positions of every vertex, once per view: xy (B, N, 2); and each triangle's
-    covered pixel rows [rows[b, f, 0], rows[b, f, 1]] (empty, lo > hi, when a corner lies
-    behind the near plane or is NaN). The same arithmetic as a per-triangle projection, so
-    the z-buffer sees identical coordinates; the band jobs then skip a triangle in O(1)."""
-    n_views = verts.shape[0]
-    for b in numba.prange(n_views):
-        fx, fy, cx, cy = intr[b, 0], intr[b, 1], intr[b, 2], intr[b, 3]
-        for i in range(verts.shape[1]):
-            z = verts[b, i, 2]
-            if z > NEAR:                      # also false for NaN; such vertices stay unused
-                xy[b, i, 0] = fx * verts[b, i, 0] / z + cx
-                xy[b, i, 1] = fy * verts[b, i, 1] / z + cy
-        for f in range(tris.shape[0]):
-            i0, i1, i2 = tris[f, 0], tris[f, 1], tris[f, 2]
-            if not (verts[b, i0, 2] > NEAR and verts[b, i1, 2] > NEAR and verts[b, i2, 2] > NEAR):
-                rows[b, f, 0], rows[b, f, 1] = 1, 0
-                continue
-            y0, y1, y2 = xy[b, i0, 1], xy[b, i1, 1], xy[b, i2, 1]
-            lo = np.ceil(min(y0, min(y1, y2)))
-            hi = np.floor(max(y0, max(y1, y2)))
-            if not (lo <= hi) or hi < 0 or lo > 2.0e9:   # NaN, above the image, or absurdly far off
-                rows[b, f, 0], rows[b, f, 1] = 1, 0
-            else:
-                rows[b, f, 0], rows[b, f, 1] = int(max(lo, -1.0)), int(min(hi, 2.0e9))
-
-
-@numba.njit(parallel=True, cache=True)
-def _zbuffer(verts, tris, intr, xy, rows, height, width, bands, out):
-    """verts (B, N, 3) float64 camera frame; tris (F, 3) int64; intr (B, 4); xy, rows from
-    ``_project``; out (B, H, W) int32 filled with -1. Parallel over (view, row band) pairs:
-    each band owns its rows, so no two threads write the same pixel."""
-    n_views = verts.shape[0]
-    band_h = (height + bands - 1) // bands
-    for job in numba.prange(n_views * bands):
-        b = job // bands
-        r0 = (job % bands) * band_h
-        r1 = min(height, r0 + band_h)
-        if r0 >= r1:
-            continue
-        zbuf = np.full((r1 - r0, width), np.inf)
-        for f in range(tris.shape[0]):
-            ymin = max(r0, rows[b, f, 0])
-            ymax = min(r1 - 1, rows[b, f, 1])
-            if ymin > ymax:
-                continue
-            i0, i1, i2 = tris[f, 0], tris[f, 1], tris[f, 2]
-            z0, z1, z2 = verts[b, i0, 2], verts[b, i1, 2], verts[b, i2, 2]
-            x0, y0 = xy[b, i0, 0], xy[b, i0, 1]
-            x1, y1 = xy[b, i1, 0], xy[b, i1, 1]
-            x2, y2 = xy[b, i2, 0], xy[b, i2, 1]
-            xmin = max(0, int(np.ceil(min(x0, min(x1, x2)))))
-            xmax = min(width - 1, int(np.floor(max(x0, max(x1, x2)))))
-            if xmin > xmax:
-                continue
-            area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
-            if abs(area) < 1e-12:
-                continue
-            inv_area = 1.0 / area
-            for y in range(ymin, ymax + 1):
-                for x in range(xmin, xmax + 1):
-                    # screen-space barycentrics (either winding: both faces are drawn)
-                    w0 = ((x1 - x) * (y2 - y) - (x2 - x) * (y1 - y)) * inv_area
-                    w1 = ((x2 - x) * (y0 - y) - (x0 - x) * (y2 - y)) * inv_area
-                    w2 = 1.0 - w0 - w1
-                    if w0 < 0.0 or w1 < 0.0 or w2 < 0.0:
-                        continue
-                    # perspective-correct depth: 1/z is affine in screen space
-                    z = 1.0 / (w0 / z0 + w1 / z1 + w2 / z2)
-                    if z < zbuf[y - r0, x]:
-                        zbuf[y - r0, x] = z
-                        out[b, y, x] = f
-
+# --- visibility -------------------------------------------------------------------------------
+# The numpy z-buffer: ~30 ms a 300 px view of the face; numba's (~4 ms) cost ~1 s to import and
+# load from its cache in every optimize process, for two calls.
 
 def rasterize(vertices: np.ndarray | torch.Tensor, triangles: np.ndarray, intrinsics: np.ndarray | torch.Tensor,
-              height: int, width: int, bands: int = 8) -> np.ndarray:
+              height: int, width: int) -> np.ndarray:
     """Triangle id per pixel (B, H, W) int32, -1 where no triangle covers the pixel centre.
 
     vertices: (B, N, 3) camera-frame positions, metres (detached if a tensor); triangles:
@@ -127,12 +46,19 @@ def rasterize(vertices: np.ndarray | torch.Tensor, triangles: np.ndarray, intrin
     k = _numpy(intrinsics, np.float64)
     if v.ndim != 3 or v.shape[2] != 3 or k.shape != (v.shape[0], 4):
         raise ValueError(f"expected vertices (B, N, 3) and intrinsics (B, 4), got {v.shape} and {k.shape}")
+    t = np.asarray(triangles, np.int64)
     out = np.full((v.shape[0], height, width), -1, np.int32)
-    v, t, k = np.ascontiguousarray(v), np.ascontiguousarray(triangles, np.int64), np.ascontiguousarray(k)
-    xy = np.zeros((v.shape[0], v.shape[1], 2))
-    rows = np.empty((v.shape[0], len(t), 2), np.int64)
-    _project(v, t, k, xy, rows)
-    _zbuffer(v, t, k, xy, rows, int(height), int(width), int(max(1, bands)), out)
+    for b in range(v.shape[0]):
+        z = v[b, :, 2]
+        near = z > NEAR                              # also false for NaN
+        zs = np.where(near, z, 1.0)
+        xy = np.stack([k[b, 0] * v[b, :, 0] / zs + k[b, 2], k[b, 1] * v[b, :, 1] / zs + k[b, 3]], axis=1)
+        good = near & np.isfinite(xy).all(axis=1)   # corners behind the near plane or NaN: not drawn
+        drawn = np.flatnonzero(good[t].all(axis=1))
+        xy[~good] = 0.0
+        frags = _zbuffer(xy, t[drawn], width, height, depth=zs)
+        hit = frags.triangle >= 0
+        out[b][hit] = drawn[frags.triangle[hit]]
     return out
 
 
