@@ -99,16 +99,17 @@ def save(out: Path, head: HeadModel) -> Path:
     return out / "head-model.json"
 
 
-def load(root: str | Path, model: MorphableModel | None = None) -> HeadModel:
-    """Load a head-model folder; with ``model``, check it was built on that topology."""
+def load(root: str | Path, model: MorphableModel | None = None, templates: bool = True) -> HeadModel:
+    """Load a head-model folder; with ``model``, check it was built on that topology;
+    ``templates=False`` leaves the tile templates unread (``templates`` is then empty)."""
     root = Path(root)
     manifest = artefacts.read_json(root / "head-model.json", FORMAT)
     try:
         s = np.load(root / "shape.npz")
-        t = np.load(root / "templates.npz")
+        t = np.load(root / "templates.npz") if templates else None
         head = HeadModel(vertices=s["vertices"].astype(np.int64), mean=s["mean"].astype(np.float64),
                          basis=s["basis"].astype(np.float64), variance=s["variance"],
-                         templates={k: t[k] for k in t.files}, manifest=manifest)
+                         templates={k: t[k] for k in t.files} if t is not None else {}, manifest=manifest)
     except (OSError, KeyError, ValueError) as e:
         raise InputError(root, f"incomplete or corrupt head model ({e})") from None
     if model is not None:

@@ -20,6 +20,8 @@ from . import accessories, complete, iris
 from .model import load as load_head_model
 
 FORMAT = "hifihead.head/2"
+
+
 @dataclass
 class Settings:
     """ridge: head-model regression prior (1 = a 1 mm residual weighs one std of a mode);
@@ -68,7 +70,7 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, model_dir: Path, head_d
     if len(face) != model.n_vertices:
         raise InputError(model_dir, f"model package has {model.n_vertices} vertices, optimize's mesh.ply {len(face)}: "
                                     "another topology")
-    head_model = load_head_model(head_dir, model)
+    head_model = load_head_model(head_dir, model, templates=False)     # the tiles are head-textures'
     view, used = _reference_view(views_dir, vdoc, odoc)
     image = artefacts.read_image(views_dir / view["color"])
     timings["read_s"] = time.perf_counter() - t0
