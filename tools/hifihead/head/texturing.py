@@ -100,21 +100,13 @@ def find_maps(maps: Path) -> Maps:
 
 def read_iris(head_dir: Path) -> tuple[np.ndarray, float]:
     """(linear RGB (3,), angular radius in degrees on the mean eyeball) of complete-head's
-    iris (head.json)."""
+    iris (head.json, checked against its schema)."""
     if not head_dir.is_dir():
         raise InputError(head_dir, "head folder not found (run 'hifihead complete-head' first)")
-    doc = artefacts.read_json(head_dir / "head.json")
-    if not isinstance(doc, dict) or doc.get("format") != HEAD_FORMAT:
-        raise InputError(head_dir / "head.json", f"expected format {HEAD_FORMAT!r}")
-    iris = doc.get("iris") or {}
-    try:
-        colour = np.asarray(iris["colour_linear"], np.float64)
-        degrees = float(iris["angular_radius_deg"])
-    except (KeyError, TypeError, ValueError):
-        raise InputError(head_dir / "head.json", "iris needs colour_linear and angular_radius_deg") from None
-    if colour.shape != (3,) or not np.isfinite(colour).all() or not np.isfinite(degrees) or degrees <= 0:
-        raise InputError(head_dir / "head.json", "iris colour_linear must be 3 finite numbers and "
-                                                 "angular_radius_deg positive")
+    iris = artefacts.read_json(head_dir / "head.json", HEAD_FORMAT)["iris"]
+    colour, degrees = np.asarray(iris["colour_linear"], np.float64), float(iris["angular_radius_deg"])
+    if not (np.isfinite(colour).all() and np.isfinite(degrees)):
+        raise InputError(head_dir / "head.json", "iris colour_linear and angular_radius_deg must be finite")
     return colour, degrees
 
 
