@@ -55,7 +55,7 @@ rule refine_population_index:
         "logs/refine/population_index.log",
     threads: 1
     resources:
-        mem_mb=1500,
+        mem_mb=3000,
         runtime=10,
     conda:
         "../envs/hifihead.yaml"
@@ -105,7 +105,9 @@ rule refine_maps:
         hifihead=HIFIHEAD,
     log:
         "logs/{capture}/refine_maps.log",
-    threads: 2
+    # one core: on the demo two BLAS threads took the same wall time (2.1 s) for more CPU, and
+    # one core lets it run beside the hair and the rig
+    threads: 1
     resources:
         mem_mb=3000,
         runtime=10,

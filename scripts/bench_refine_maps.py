@@ -1,6 +1,6 @@
 """Benchmark refine-maps' inference: seconds for the albedo and normal networks on one map.
 
-Target: <= 10 s for a 2048 map on 2 cores (torch threads 2). The networks are those of a
+Target: <= 10 s for a 2048 map on 2 cores (2 BLAS threads; ``--device cuda``: a GPU). The networks are those of a
 networks folder (``--networks``), or, without one, freshly initialised networks of the
 default architecture with a random last layer (the cost does not depend on the weights);
 the face mask is the model's face charts at that resolution. The machine's 2 cores are
@@ -9,7 +9,7 @@ seconds too: on an idle machine the wall time is about CPU seconds / threads.
 
     .venv/bin/python scripts/bench_refine_maps.py --resolution 2048 [--networks models/refine] [--repeat 3]
 
-Result: results/bench_refine_maps/<resolution>_t<threads>.json.
+Result: results/bench_refine_maps/<resolution>_t<threads>_<device>.json.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _networks(args):
     labels = np.where(face, stripes, 255).astype(np.uint8)
     weights = np.zeros((8, len(FEATURE_SIGMAS) + 5))
     weights[:, -1] = np.log(1e-5)
-    return package.Networks(nets[0], nets[1], face, {"resolution": args.resolution}, labels,
+    return package.Networks(nets[0].to_arrays(), nets[1].to_arrays(), face, {"resolution": args.resolution}, labels,
                             Calibration(weights, np.zeros(8)))
 
 
@@ -61,25 +61,26 @@ def main() -> None:
     ap.add_argument("--tile", type=int, default=infer.TileSettings.tile)
     ap.add_argument("--overlap", type=int, default=infer.TileSettings.overlap)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--device", choices=["cpu", "cuda"], default="cpu", help="cpu: numpy (refine/forward.py); cuda: torch")
     args = ap.parse_args()
     nets = _networks(args)
     r = nets.resolution
     rng = np.random.default_rng(0)
     albedo = rng.uniform(0.1, 0.6, (r, r, 3)).astype(np.float32)
     normal = np.dstack([rng.normal(0, 0.1, (r, r, 2)), np.ones((r, r))]).astype(np.float32)
-    settings = infer.TileSettings(tile=args.tile, overlap=args.overlap, threads=args.threads)
+    settings = infer.TileSettings(tile=args.tile, overlap=args.overlap, threads=args.threads, device=args.device)
     load_before = os.getloadavg()
     runs = []
     for _ in range(args.repeat):
         t, cpu = time.perf_counter(), time.process_time()
         _, _, stats = infer.refine(nets, albedo, normal, settings)
         runs.append({"total_s": round(time.perf_counter() - t, 3), "cpu_s": round(time.process_time() - cpu, 3), **stats})
-    doc = {"resolution": r, "threads": args.threads, "tile": args.tile, "overlap": args.overlap,
+    doc = {"resolution": r, "threads": args.threads, "device": args.device, "tile": args.tile, "overlap": args.overlap,
            "networks": str(args.networks) if args.networks else "default architecture, untrained",
            "face_fraction": float(nets.face.mean()), "runs": runs,
            "best_total_s": min(x["total_s"] for x in runs), "best_cpu_s": min(x["cpu_s"] for x in runs),
            "load_average_before": load_before, "load_average_after": os.getloadavg()}
-    out = ROOT / "results" / "bench_refine_maps" / f"{r}_t{args.threads}.json"
+    out = ROOT / "results" / "bench_refine_maps" / f"{r}_t{args.threads}_{args.device}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(doc, indent=1) + "\n")
     print(json.dumps({k: doc[k] for k in ("resolution", "threads", "best_total_s", "best_cpu_s", "load_average_before", "load_average_after")}))

@@ -10,7 +10,7 @@ import torch
 
 from hifihead import artefacts
 from hifihead.cli import cli
-from hifihead.devices import torch_device
+from hifihead.devices import resolve, torch_device
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (torch sees none)")
 
@@ -20,6 +20,15 @@ def test_device_names():
     assert torch_device("auto") == torch.device("cuda" if torch.cuda.is_available() else "cpu")
     with pytest.raises(ValueError, match="auto, cpu or cuda"):
         torch_device("gpu")
+
+
+def test_resolve_needs_no_torch_where_no_gpu_can_be(monkeypatch):
+    assert resolve("cpu") == "cpu"
+    assert resolve("auto") == ("cuda" if torch.cuda.is_available() else "cpu")
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "-1")
+    assert resolve("auto") == "cpu"
+    with pytest.raises(ValueError, match="auto, cpu or cuda"):
+        resolve("gpu")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without a GPU")

@@ -124,7 +124,7 @@ def test_training_is_deterministic_and_lowers_l1(trained):
     heads = synthetic_heads(2, seed=9)
     fit = degrade.blur(4)
     errs_fit, errs_ref = [], []
-    nets = package.Networks(result.albedo, result.normal, face, {"resolution": R})
+    nets = package.Networks(result.albedo.to_arrays(), result.normal.to_arrays(), face, {"resolution": R})
     for a, n in heads:
         fa, fn = fit(a, n, np.random.default_rng(0))
         ra, rn = infer.refine(nets, fa, fn, infer.TileSettings(tile=64, overlap=16))[:2]
@@ -147,8 +147,9 @@ def test_training_is_deterministic_and_lowers_l1(trained):
 def test_tiled_inference_matches_whole_map(trained):
     result, face = trained
     x = synthetic_heads(1, seed=5)[0][0] ** (1 / 2.2)
-    whole, _ = infer.tiled_residual(result.albedo, x, face, infer.TileSettings(tile=R, overlap=0))
-    tiled, n = infer.tiled_residual(result.albedo, x, face, infer.TileSettings(tile=64, overlap=24))
+    net = result.albedo.to_arrays()
+    whole, _ = infer.tiled_residual(net, x, face, infer.TileSettings(tile=R, overlap=0))
+    tiled, n = infer.tiled_residual(net, x, face, infer.TileSettings(tile=64, overlap=24))
     assert n > 1
     scale = np.abs(whole).mean()
     assert scale > 0
@@ -164,14 +165,14 @@ def test_package_round_trip_and_errors(trained, tmp_path):
     result, face = trained
     manifest = {"source": {"population": "x", "n_heads": 4}, "training": {"settings": {}, "steps": 60, "seconds": 1.0,
                                                                             "history": result.history}}
-    package.save(tmp_path / "nets", result.albedo, result.normal, face, manifest, None)
+    package.save(tmp_path / "nets", result.albedo.to_arrays(), result.normal.to_arrays(), face, manifest, None)
     nets = package.load(tmp_path / "nets")
     assert nets.resolution == R and nets.face.sum() == face.sum()
     x = torch.rand(1, 3, 64, 64)
-    assert torch.equal(nets.albedo(x, x), result.albedo(x, x))
+    assert torch.equal(Generator.from_arrays(nets.albedo)(x, x), result.albedo(x, x))
     with pytest.raises(InputError, match="not found"):
         package.load(tmp_path / "missing")
-    (tmp_path / "nets" / "albedo_net.pt").write_bytes(b"not a network")
+    (tmp_path / "nets" / "albedo_net.npz").write_bytes(b"not a network")
     with pytest.raises(InputError, match="checksum"):
         package.load(tmp_path / "nets")
 
@@ -226,8 +227,8 @@ def test_noise_generator_is_identity_high_pass_and_tiles():
     assert (g.residual(x2) - r).abs().mean() > 0.3 * r.abs().mean()
     face, _ = face_and_regions()
     img = np.concatenate([synthetic_heads(1, seed=5)[0][0] ** (1 / 2.2), infer.detail_noise(R, R, 1)], -1)
-    whole, _ = infer.tiled_residual(g, img, face, infer.TileSettings(tile=R, overlap=0))
-    tiled, n = infer.tiled_residual(g, img, face, infer.TileSettings(tile=64, overlap=24))
+    whole, _ = infer.tiled_residual(g.to_arrays(), img, face, infer.TileSettings(tile=R, overlap=0))
+    tiled, n = infer.tiled_residual(g.to_arrays(), img, face, infer.TileSettings(tile=64, overlap=24))
     assert n > 1 and np.abs(tiled - whole).mean() < 0.1 * np.abs(whole).mean()
     assert np.array_equal(infer.detail_noise(8, 8, 1), infer.detail_noise(8, 8, 1))
 
@@ -241,7 +242,7 @@ def test_detail_term_draws_detail_the_l1_averages_away():
         result = train.train(store_of(heads), regions, face, fit, small_settings(
             albedo_net=NOISY_A, normal_net=NOISY_N, w_gan_albedo=0, w_gan_normal=0, w_detail_albedo=w,
             w_detail_normal=w, detail_sigmas=(1.0,), detail_cell=8, max_steps=40))
-        nets = package.Networks(result.albedo, result.normal, face, {"resolution": R})
+        nets = package.Networks(result.albedo.to_arrays(), result.normal.to_arrays(), face, {"resolution": R})
         a, n = synthetic_heads(1, seed=9)[0]
         fa, fn = fit(a, n, np.random.default_rng(0))
         ra, _ = infer.refine(nets, fa, fn, infer.TileSettings(tile=R, overlap=0))[:2]

@@ -25,7 +25,7 @@ def _nets(folder, resolution=R, seed=0):
     face = (yy - resolution / 2) ** 2 + (xx - resolution / 2) ** 2 < (0.4 * resolution) ** 2
     manifest = {"source": {"population": "p", "n_heads": 2},
                 "training": {"settings": {}, "steps": 0, "seconds": 0.0, "history": []}}
-    package.save(folder, a, n, face, manifest, None)
+    package.save(folder, a.to_arrays(), n.to_arrays(), face, manifest, None)
     return face
 
 
@@ -103,12 +103,36 @@ def test_bad_inputs_give_one_error_line(setup):
            "trained at 128 px")
     _fails(["refine-maps", str(tmp / "regional"), "--out", str(out), "--networks", str(tmp / "no-nets")], out,
            "networks folder not found")
-    # a foreign (but readable) state dict with a matching checksum
-    torch.save({"weight": torch.zeros(3)}, tmp / "nets" / "normal_net.pt")
+    # a folder of the previous format (torch pickles)
     doc = json.loads((tmp / "nets" / "refine.json").read_text())
-    doc["sha256"]["normal"] = package.sha256(tmp / "nets" / "normal_net.pt")
-    (tmp / "nets" / "refine.json").write_text(json.dumps(doc))
-    _fails(["refine-maps", str(tmp / "regional"), *base], out, "not a normal network")
+    (tmp / "nets" / "refine.json").write_text(json.dumps({**doc, "format": "hifihead.refine-networks/1"}))
+    _fails(["refine-maps", str(tmp / "regional"), *base], out, "expected 'hifihead.refine-networks/2'")
+    # foreign (but readable) weights with a matching checksum; then a file that is no npz
+    for content, match in (({"weight": np.zeros(3)}, "not the normal network of its spec"),
+                           (None, "not a normal network")):
+        if content is None:
+            (tmp / "nets" / "normal_net.npz").write_bytes(b"not a network")
+        else:
+            np.savez(tmp / "nets" / "normal_net.npz", **content)
+        doc["sha256"]["normal"] = package.sha256(tmp / "nets" / "normal_net.npz")
+        (tmp / "nets" / "refine.json").write_text(json.dumps(doc))
+        _fails(["refine-maps", str(tmp / "regional"), *base], out, match)
     # a truncated file
-    (tmp / "nets" / "albedo_net.pt").write_bytes((tmp / "nets" / "albedo_net.pt").read_bytes()[:100])
+    (tmp / "nets" / "albedo_net.npz").write_bytes((tmp / "nets" / "albedo_net.npz").read_bytes()[:100])
     _fails(["refine-maps", str(tmp / "regional"), *base], out, "checksum")
+
+
+def test_refine_maps_on_the_cpu_imports_no_torch(setup):
+    """CPU inference is numpy's (refine/forward.py): torch's import would be most of the stage."""
+    import subprocess
+    import sys
+
+    tmp, *_ = setup
+    code = ("import sys; from hifihead.cli import cli; "
+            f"sys.argv = ['hifihead', 'refine-maps', {str(tmp / 'regional')!r}, '--out', {str(tmp / 'out')!r}, "
+            f"'--networks', {str(tmp / 'nets')!r}, '--tile', '32', '--overlap', '8', '--device', 'cpu']\n"
+            "try:\n    cli()\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "assert 'torch' not in sys.modules, 'torch imported'")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert (tmp / "out" / "albedo.exr").is_file()

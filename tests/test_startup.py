@@ -41,6 +41,9 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.head.pipeline", ("open3d", "torch")),
     ("hifihead.head.texturing", ("open3d", "torch")),
     ("hifihead.fitting.optimize", ("numba",)),               # its visibility is render.zbuffer's
+    ("hifihead.refine.infer", ("open3d", "torch")),          # CPU inference: refine/forward.py
+    ("hifihead.refine.package", ("torch",)),                 # the weights are npz arrays
+    ("hifihead.devices", ("torch",)),
 ])
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
     loaded = _loaded_after(f"import {module}")

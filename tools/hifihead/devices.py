@@ -1,9 +1,35 @@
-"""Which torch device a stage computes on: the ``--device auto|cpu|cuda`` of optimize
+"""Which device a stage computes on: the ``--device auto|cpu|cuda`` of optimize
 (``--set device=...``) and refine-maps. auto = CUDA when torch sees a CUDA device, else CPU."""
 
 from __future__ import annotations
 
+import os
+import sys
+
 DEVICES = ("auto", "cpu", "cuda")
+# what an NVIDIA driver makes visible (Linux; /dev/dxg: WSL)
+DRIVER_PATHS = ("/proc/driver/nvidia/version", "/dev/nvidiactl", "/dev/dxg")
+
+
+def cuda_possible() -> bool:
+    """False when no CUDA device can be there (no NVIDIA driver visible, macOS, or
+    CUDA_VISIBLE_DEVICES empty or -1), so that auto needs no torch import (~2 s) to say cpu."""
+    visible = os.environ.get("CUDA_VISIBLE_DEVICES")
+    if visible is not None and visible.strip() in ("", "-1"):
+        return False
+    if sys.platform == "darwin":
+        return False
+    return sys.platform == "win32" or any(os.path.exists(p) for p in DRIVER_PATHS)
+
+
+def resolve(name: str) -> str:
+    """auto | cpu | cuda -> "cpu" or "cuda"; ValueError for cuda when torch sees no CUDA
+    device. Imports torch only where a CUDA device may be there."""
+    if name not in DEVICES:
+        raise ValueError(f"device: expected auto, cpu or cuda, got {name!r}")
+    if name == "cpu" or (name == "auto" and not cuda_possible()):
+        return "cpu"
+    return torch_device(name).type
 
 
 def torch_device(name: str):

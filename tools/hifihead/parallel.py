@@ -56,6 +56,16 @@ def read_ahead(fn: Callable[[T], R], items: Iterable[T], ahead: int = 2) -> Iter
                 f.cancel()
 
 
+def blas_threads(n: int):
+    """Context: numpy's and scipy's OpenBLAS with at most ``n`` threads (without threadpoolctl:
+    unchanged)."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        return contextlib.nullcontext()
+    return threadpool_limits(limits=n, user_api="blas")
+
+
 def one_blas_thread():
     """Context: numpy's and scipy's OpenBLAS with one thread. For stages whose products are small
     or tall and skinny ((N, 3) pixels or vertices times a 3 x 3 or K-column matrix): OpenBLAS's
@@ -63,11 +73,7 @@ def one_blas_thread():
     (fit-init's shape fit 1.25 s with two threads vs 0.16-0.24 s with one; hair's CIELAB of four
     views 0.38 vs 0.15 CPU s, the same bytes; complete-head 2.0 vs 1.7 CPU s). Without
     threadpoolctl: unchanged (a speed-up only)."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:
-        return contextlib.nullcontext()
-    return threadpool_limits(limits=1, user_api="blas")
+    return blas_threads(1)
 
 
 @contextlib.contextmanager

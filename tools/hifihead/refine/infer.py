@@ -9,6 +9,9 @@ trained on the face only); a few-texel feather joins the two.
 Networks that read noise (stochastic detail) get one seeded noise map of the whole map
 (``detail_noise``), cut with the tiles: the output is deterministic and does not depend on
 the tiling beyond the cross-fade.
+
+On the CPU the tiles go through ``forward`` (numpy: no torch import); on a GPU through the
+torch module of the same weights (``networks.Generator.from_arrays``).
 """
 
 from __future__ import annotations
@@ -18,11 +21,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import torch
 
 from ..color import srgb_decode, srgb_encode
+from ..parallel import blas_threads
 from . import calibrate
-from .networks import Generator
+from .forward import ArrayGenerator
 from .package import Networks
 
 
@@ -38,9 +41,9 @@ def detail_noise(h: int, w: int, channels: int, seed: int = NOISE_SEED) -> np.nd
 class TileSettings:
     tile: int = 544           # 4 x 4 tiles cover 2048 with 32 texels shared (13 % extra work)
     overlap: int = 32
-    threads: int = 2
+    threads: int = 2          # BLAS threads on the CPU, torch's intra-op threads on a GPU
     feather_px: float = 4.0
-    device: str = "cpu"       # a torch device name (devices.torch_device resolves auto)
+    device: str = "cpu"       # cpu (numpy) or a torch device name (devices.resolve resolves auto)
 
 
 def tile_starts(length: int, tile: int, overlap: int) -> list[int]:
@@ -59,7 +62,25 @@ def _ramp(tile: int, overlap: int, first: bool, last: bool) -> np.ndarray:
     return up * down
 
 
-def tiled_residual(net: Generator, x: np.ndarray, face: np.ndarray, s: TileSettings) -> tuple[np.ndarray, int]:
+def _tile_function(net: ArrayGenerator, s: TileSettings):
+    """tile (T, T, C_in + C_noise) -> residual (T, T, C_out) on ``s.device``."""
+    if s.device == "cpu":
+        return net.residual
+    import torch
+
+    from .networks import Generator
+
+    device = torch.device(s.device)
+    module = Generator.from_arrays(net).to(device)
+
+    def run(tile: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            t = torch.from_numpy(np.ascontiguousarray(tile.transpose(2, 0, 1)))[None].to(device)
+            return module.residual(t)[0].cpu().numpy().transpose(1, 2, 0)
+    return run
+
+
+def tiled_residual(net: ArrayGenerator, x: np.ndarray, face: np.ndarray, s: TileSettings) -> tuple[np.ndarray, int]:
     """Blended residual (H, W, C_out) of ``net`` on x (H, W, C_in + C_noise: condition, then
     noise), over tiles touching ``face``; returns it and the number of tiles run."""
     h, w = face.shape
@@ -69,20 +90,17 @@ def tiled_residual(net: Generator, x: np.ndarray, face: np.ndarray, s: TileSetti
     weight = np.zeros((h, w, 1), np.float32)
     rows, cols = tile_starts(h, tile, s.overlap), tile_starts(w, tile, s.overlap)
     n = 0
-    device = torch.device(s.device)
-    net = net.to(device)
-    with torch.inference_mode():
-        for i, r in enumerate(rows):
-            for j, c in enumerate(cols):
-                if not face[r:r + tile, c:c + tile].any():
-                    continue
-                t = torch.from_numpy(np.ascontiguousarray(x[r:r + tile, c:c + tile].transpose(2, 0, 1)))[None]
-                res = net.residual(t.to(device))[0].cpu().numpy().transpose(1, 2, 0)
-                win = np.outer(_ramp(tile, s.overlap, i == 0, i == len(rows) - 1),
-                               _ramp(tile, s.overlap, j == 0, j == len(cols) - 1))[..., None]
-                out[r:r + tile, c:c + tile] += res * win
-                weight[r:r + tile, c:c + tile] += win
-                n += 1
+    run = _tile_function(net, s)
+    for i, r in enumerate(rows):
+        for j, c in enumerate(cols):
+            if not face[r:r + tile, c:c + tile].any():
+                continue
+            res = run(x[r:r + tile, c:c + tile])
+            win = np.outer(_ramp(tile, s.overlap, i == 0, i == len(rows) - 1),
+                           _ramp(tile, s.overlap, j == 0, j == len(cols) - 1))[..., None]
+            out[r:r + tile, c:c + tile] += res * win
+            weight[r:r + tile, c:c + tile] += win
+            n += 1
     return out / np.maximum(weight, 1e-6), n
 
 
@@ -99,7 +117,15 @@ def refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray,
     """
     if normals not in NORMALS:
         raise ValueError(f"normals must be one of {NORMALS}, not {normals!r}")
-    torch.set_num_threads(settings.threads)
+    if settings.device != "cpu":
+        import torch
+        torch.set_num_threads(settings.threads)
+    with blas_threads(settings.threads):
+        return _refine(nets, albedo, normal, settings, normals)
+
+
+def _refine(nets: Networks, albedo: np.ndarray, normal: np.ndarray, settings: TileSettings,
+            normals: str) -> tuple[np.ndarray, np.ndarray, dict]:
     t0 = time.perf_counter()
     blend = cv2.GaussianBlur(cv2.dilate(nets.face.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(np.float32),
                              (0, 0), settings.feather_px)[..., None]

@@ -30,21 +30,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-
-@dataclass(frozen=True)
-class GeneratorSpec:
-    in_channels: int
-    out_channels: int
-    width: int = 24           # channels of the first U-Net level, doubled per level (capped)
-    levels: int = 3           # stride-2 steps below the first level
-    max_width: int = 64
-    shuffle: int = 4          # the U-Net's first level runs at 1 / shuffle of the resolution
-    noise_channels: int = 0   # per-texel N(0, 1) channels read after the in_channels
-    high_pass_sigma: float = 0.0  # > 0: out = base + (r - Gaussian(r, sigma)) (texels)
-    noise_kernel: int = 0     # > 0 (odd): full-resolution noise injection (texture filter size)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from .forward import ArrayGenerator
+from .spec import GeneratorSpec   # noqa: F401 (also imported from here)
 
 
 @dataclass(frozen=True)
@@ -70,7 +57,7 @@ class Generator(nn.Module):
     def __init__(self, spec: GeneratorSpec):
         super().__init__()
         self.spec = spec
-        widths = [min(spec.width * 2 ** i, spec.max_width) for i in range(spec.levels + 1)]
+        widths = spec.widths
         c_in = spec.in_channels + spec.noise_channels
         self.stem = nn.Sequential(nn.Conv2d(spec.shuffle ** 2 * c_in, widths[0], 3, padding=1), _act(),
                                   nn.Conv2d(widths[0], widths[0], 3, padding=1), _act())
@@ -81,7 +68,7 @@ class Generator(nn.Module):
         self.up = nn.ModuleList(
             nn.Sequential(nn.Conv2d(widths[i + 1] + widths[i], widths[i], 3, padding=1), _act())
             for i in reversed(range(spec.levels)))
-        self.inject = spec.noise_channels > 0 and spec.noise_kernel > 0
+        self.inject = spec.injects_noise
         # the U-Net's outputs: the residual, and with injection a gain map per noise channel
         # and output channel (pores and hairs darken red more than blue)
         n_out = spec.out_channels * (1 + (spec.noise_channels if self.inject else 0))
@@ -103,7 +90,7 @@ class Generator(nn.Module):
 
     @property
     def multiple(self) -> int:
-        return self.spec.shuffle * 2 ** self.spec.levels
+        return self.spec.multiple
 
     def residual_parts(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """x (B, in_channels + noise_channels, H, W) -> (the U-Net's residual, the injected
@@ -135,6 +122,17 @@ class Generator(nn.Module):
 
     def forward(self, x: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
         return base + self.residual(x)
+
+    def to_arrays(self) -> ArrayGenerator:
+        """The spec and weights as float32 arrays (what the networks folder stores)."""
+        return ArrayGenerator(self.spec, {k: v.detach().cpu().float().numpy().copy() for k, v in self.state_dict().items()})
+
+    @classmethod
+    def from_arrays(cls, arrays: ArrayGenerator) -> "Generator":
+        """The torch module of stored weights, in eval mode."""
+        net = cls(arrays.spec)
+        net.load_state_dict({k: torch.from_numpy(np.asarray(v, np.float32)) for k, v in arrays.weights.items()})
+        return net.eval()
 
 
 class Discriminator(nn.Module):

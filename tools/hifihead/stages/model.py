@@ -219,8 +219,9 @@ def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, 
     After the networks, a per-region calibration of the refined albedo's pore / hair band
     energy is learnt from --calibration-heads fitted training heads (docs/refine.md).
 
-    OUT gets refine.json (schema data_schema/refine-networks.v1.schema.json: networks, file
-    checksums, training record and loss history, calibration), albedo_net.pt, normal_net.pt,
+    OUT gets refine.json (schema data_schema/refine-networks.v2.schema.json: networks, file
+    checksums, training record and loss history, calibration), albedo_net.npz, normal_net.npz
+    (the generators' weights),
     face_mask.png, regions.png (the bases' regions, for the calibration) and loss_curve.png.
     """
     import numpy as np
@@ -255,7 +256,7 @@ def train_refine(population: Path, bases_dir: Path, out: Path, budget_s: float, 
         cal = calibrate.learn(data.store, data.regions, data.face, data.degrade, labels, calibration_heads,
                               np.random.default_rng(seed + 1), settings.augment)
         manifest["training"]["calibration_seconds"] = round(time.perf_counter() - t, 1)
-    path = package.save(out, result.albedo, result.normal, data.face, manifest, png, labels, cal)
+    path = package.save(out, result.albedo.to_arrays(), result.normal.to_arrays(), data.face, manifest, png, labels, cal)
     click.echo(f"wrote {path}: {result.steps} steps on {result.heads_seen} augmented heads in {result.seconds:.0f} s"
                + (f", calibration from {calibration_heads} heads" if cal is not None else ""))
 @model.command("build-hair")

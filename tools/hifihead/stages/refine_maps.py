@@ -16,9 +16,9 @@ import numpy as np
               show_default=True, help="Networks folder from 'hifihead model train-refine'.")
 @click.option("--tile", type=int, default=544, show_default=True, help="Inference tile size (texels).")
 @click.option("--overlap", type=int, default=32, show_default=True, help="Texels shared by neighbouring tiles.")
-@click.option("--threads", type=int, default=2, show_default=True, help="Torch CPU threads.")
+@click.option("--threads", type=int, default=2, show_default=True, help="CPU threads (BLAS on the CPU, torch's on a GPU).")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True,
-              help="Where the networks run: auto = CUDA when torch sees a GPU, else CPU.")
+              help="Where the networks run: auto = CUDA when torch sees a GPU, else the CPU (numpy, without torch).")
 @click.option("--normals", type=click.Choice(["network", "fit"]), default="fit", show_default=True,
               help="Normal map: the regional fit's passed through, or the normal network's (which makes the "
                    "fit's smoothed map worse: +0.005 deg on the tuning heads, docs/refine.md).")
@@ -37,14 +37,14 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
     """
     from .. import artefacts
     from ..color import srgb_encode
-    from ..devices import torch_device
+    from ..devices import resolve
     from ..errors import InputError
     from ..refine import infer, inputs, package
 
     if tile < 32 or not 0 <= overlap < tile // 2:
         raise click.BadParameter("need tile >= 32 and 0 <= overlap < tile / 2", param_hint="--tile/--overlap")
     try:
-        dev = torch_device(device)
+        dev = resolve(device)
     except ValueError as e:
         raise click.BadParameter(str(e), param_hint="--device") from None
     t0 = time.perf_counter()
@@ -56,7 +56,7 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
     t1 = time.perf_counter()
     albedo, normal, stats = infer.refine(nets, fitted.albedo, fitted.normal,
                                          infer.TileSettings(tile=tile, overlap=overlap, threads=threads,
-                                                            device=str(dev)), normals=normals)
+                                                            device=dev), normals=normals)
     t2 = time.perf_counter()
     with artefacts.atomic_dir(out) as tmp:
         artefacts.write_exr(tmp / "albedo.exr", albedo, half=True)
@@ -69,7 +69,7 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
                "files": {"albedo": "albedo.exr", "albedo_png": "albedo.png", "normal": "normal.exr",
                          "normal_png": "normal.png"},
                "normal_convention": "tangent space: x = +u tangent, y = +v bitangent (OpenGL Y+), z = surface normal",
-               "tiles": stats["tiles"], "device": str(dev), "normals": normals,
+               "tiles": stats["tiles"], "device": dev, "normals": normals,
                "timings": {"read_s": round(t1 - t0, 3), **{f"{k}_s": v for k, v in stats["seconds"].items()},
                            "write_s": round(time.perf_counter() - t2, 3)}}
         artefacts.write_json(tmp / "refine-maps.json", doc, "hifihead.refine-maps/1")
