@@ -127,30 +127,33 @@ def combine(samples: np.ndarray, gate_m: float) -> tuple[np.ndarray, np.ndarray]
     return depth, count
 
 
+def _neighbour(depth: np.ndarray, K: Intrinsics, mask: np.ndarray, centre: np.ndarray, i: int,
+               other: np.ndarray | None, s: Fusion) -> tuple[dict, np.ndarray | None]:
+    """One other frame's registration report and, when it is used, its resampled depth."""
+    if other is None or other.shape != depth.shape:
+        return {"frame": i, "used": False, "why": "no depth"}, None
+    T, fitness, rmse = register(depth, mask, other, K, s)
+    deg = rigid.rotation_angle_deg(T[:3, :3])
+    # motion_mm: of the face's centre
+    entry = {"frame": i, "fitness": round(fitness, 4), "rmse_mm": round(rmse * 1e3, 3) if np.isfinite(rmse) else None,
+             "motion_deg": round(deg, 3), "motion_mm": round(float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - centre)) * 1e3, 3)}
+    entry["used"] = bool(fitness >= s.min_fitness and rmse <= s.max_rmse_m and deg <= s.max_motion_deg
+                         and entry["motion_mm"] <= s.max_motion_m * 1e3)
+    return entry, resample(depth, other, K, T, s.max_spread_m) if entry["used"] else None
+
+
 def fuse_depth(depth: np.ndarray, K: Intrinsics, mask: np.ndarray, others: list[tuple[int, np.ndarray | None]],
-               s: Fusion) -> tuple[np.ndarray, dict]:
+               s: Fusion, map_fn=map) -> tuple[np.ndarray, dict]:
     """A view's depth (H, W) on the grid K fused with other frames' (index, depth (H, W) or None),
     registered on the view's ``mask`` (H, W) bool. Returns the fused depth (H, W) float32 and the
     report: per other frame its registration and whether it was used, the frames used and the
-    mean number of samples averaged per valid pixel."""
+    mean number of samples averaged per valid pixel. ``map_fn`` maps the per-frame registration
+    over ``others`` (e.g. a thread pool's map: each frame is independent of the others)."""
     mask = mask & (depth > 0)
-    stack = [depth.astype(np.float64)]
-    report = []
     centre = point_cloud(depth, K, mask, step=4).mean(axis=0) if mask.any() else np.zeros(3)
-    for i, other in others:
-        if other is None or other.shape != depth.shape:
-            report.append({"frame": i, "used": False, "why": "no depth"})
-            continue
-        T, fitness, rmse = register(depth, mask, other, K, s)
-        deg = rigid.rotation_angle_deg(T[:3, :3])
-        # motion_mm: of the face's centre
-        entry = {"frame": i, "fitness": round(fitness, 4), "rmse_mm": round(rmse * 1e3, 3) if np.isfinite(rmse) else None,
-                 "motion_deg": round(deg, 3), "motion_mm": round(float(np.linalg.norm(T[:3, :3] @ centre + T[:3, 3] - centre)) * 1e3, 3)}
-        entry["used"] = bool(fitness >= s.min_fitness and rmse <= s.max_rmse_m and deg <= s.max_motion_deg
-                             and entry["motion_mm"] <= s.max_motion_m * 1e3)
-        report.append(entry)
-        if entry["used"]:
-            stack.append(resample(depth, other, K, T, s.max_spread_m))
+    done = list(map_fn(lambda o: _neighbour(depth, K, mask, centre, o[0], o[1], s), others))
+    report = [entry for entry, _ in done]
+    stack = [depth.astype(np.float64)] + [sample for _, sample in done if sample is not None]
     fused, n = combine(np.stack(stack), s.gate_m)
     valid = fused > 0
     return fused, {"neighbours": report, "frames_used": 1 + sum(e["used"] for e in report),
@@ -158,11 +161,13 @@ def fuse_depth(depth: np.ndarray, K: Intrinsics, mask: np.ndarray, others: list[
                    "gate_mm": round(s.gate_m * 1e3, 3)}
 
 
-def fuse_view(view: View, scheme: Scheme, n_frames: int, load: Callable[[int], np.ndarray | None], s: Fusion) -> dict:
+def fuse_view(view: View, scheme: Scheme, n_frames: int, load: Callable[[int], np.ndarray | None], s: Fusion,
+              map_fn=map) -> dict:
     """Replace ``view.depth`` by its fusion with the ``s.frames`` frames on either side, registered
     on the view's rigid face region; load(i) -> frame i's preprocessed depth on the view's grid
-    (None: none). Returns the views.json entry (``fuse_depth``'s report)."""
+    (None: none). Returns the views.json entry (``fuse_depth``'s report). ``map_fn`` maps the
+    loads and the registrations (see ``fuse_depth``)."""
     mask = face_mask(scheme, view.frame.landmarks.points, view.depth_K, view.color_K)
-    others = [(i, load(i)) for i in neighbour_indices(view.frame.index, n_frames, s.frames)]
-    view.depth, report = fuse_depth(view.depth, view.depth_K, mask, others, s)
+    others = list(map_fn(lambda i: (i, load(i)), neighbour_indices(view.frame.index, n_frames, s.frames)))
+    view.depth, report = fuse_depth(view.depth, view.depth_K, mask, others, s, map_fn)
     return report

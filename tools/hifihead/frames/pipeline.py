@@ -242,10 +242,11 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
     # fusion.bilateral false: fused views average unfiltered frames, the temporal mean lowering
     # the noise without the filter's blur (docs/select-frames.md: tuning heads -5 %, test set -1 %)
     unfiltered = replace(settings.depth, bilateral_diameter=0)
-    fuse = _Fuser(views, scheme, settings, len(cap) if video else 0, lambda i: frame_depth(i)[0],
-                  None if settings.fusion.bilateral else lambda i: frame_depth(i, unfiltered)[0])
-    chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces, lambda i: frame_depth(i)[0],
-                             fuse)
+    with ThreadPoolExecutor(max(1, min(2, workers or settings.workers))) as pool:
+        fuse = _Fuser(views, scheme, settings, len(cap) if video else 0, lambda i: frame_depth(i)[0],
+                      None if settings.fusion.bilateral else lambda i: frame_depth(i, unfiltered)[0], pool.map)
+        chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces,
+                                 lambda i: frame_depth(i)[0], fuse)
     timings["selection"] = time.perf_counter() - t - fuse.seconds
     timings["fusion"] = fuse.seconds
 
@@ -282,9 +283,9 @@ class _Fuser:
     unfiltered, and a view no neighbour joined keeps its filtered depth."""
 
     def __init__(self, views: dict[int, View], scheme: L.Scheme, settings: Settings, n_frames: int, load,
-                 load_unfiltered=None):
+                 load_unfiltered=None, map_fn=map):
         self.views, self.scheme, self.s, self.n_frames, self.load = views, scheme, settings.fusion, n_frames, load
-        self.load_unfiltered = load_unfiltered
+        self.load_unfiltered, self.map_fn = load_unfiltered, map_fn
         self.original: dict[int, np.ndarray] = {}
         self.seconds = 0.0
 
@@ -303,7 +304,7 @@ class _Fuser:
         self.original[v.frame.index] = filtered = v.depth
         if self.load_unfiltered is not None:
             v.depth = self.load_unfiltered(v.frame.index)
-        v.fusion = fuse_view(v, self.scheme, self.n_frames, self.depth, self.s)
+        v.fusion = fuse_view(v, self.scheme, self.n_frames, self.depth, self.s, self.map_fn)
         v.fusion["bilateral"] = self.load_unfiltered is None
         if self.load_unfiltered is not None and v.fusion["frames_used"] <= 1:
             v.depth = filtered              # alone: the filter's noise reduction is all there is
