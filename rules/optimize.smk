@@ -19,7 +19,9 @@ rule optimize:
     params:
         sets=" ".join(optimize_sets(OPT)),
         hifihead=HIFIHEAD,
-    threads: 1
+    # two processes: the geometry (Gauss-Newton, vertex refinement) beside torch's import and
+    # the appearance (fitting/geometry_worker.py; --set geometry_first.worker=false: one)
+    threads: 2
     resources:
         mem_mb=3000,
         runtime=20,

@@ -13,7 +13,7 @@ from hifihead.fitting import appearance as A
 from hifihead.fitting import surface_fit as SF
 from hifihead.fitting.adam import Adam
 
-from test_optimize import _run, face_error_mm, make_scene
+from test_optimize import _run, _settings, face_error_mm, make_scene
 
 
 def test_adam_matches_torch_adam_with_step_decay():
@@ -98,6 +98,30 @@ def misaligned(ict_model, tmp_path_factory):
     root = tmp_path_factory.mktemp("misaligned")
     c_true, poses = make_scene(ict_model, root, seed=5)
     return root, c_true, poses
+
+
+def test_geometry_worker_gives_the_single_process_result(ict_model, ict_model_dir, misaligned, tmp_path):
+    """The geometry in a second process (the stage's default) is the same computation: the
+    same coefficients, poses, offsets and files, byte for byte; a worker whose run fails
+    passes the failure on as one error."""
+    from hifihead.errors import InputError
+    from hifihead.fitting import geometry_worker as GW
+    from hifihead.fitting import optimize as O
+
+    root, *_ = misaligned
+    s = _settings(iterations=20)
+    one = O.run(root / "views", root / "init", tmp_path / "one", ict_model_dir, None, s)
+    worker = GW.GeometryWorker(root / "views", root / "init", ict_model_dir, s)
+    two = O.run(root / "views", root / "init", tmp_path / "two", ict_model_dir, None, s, worker=worker)
+    assert not worker._proc.is_alive()
+    for key in ("shape", "views_used", "refine", "final_losses"):
+        assert one[key] == two[key], key
+    for name in ("mesh.ply", "mesh_front.ply", "identity_offset.npy", "albedo.exr"):
+        assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+    with pytest.raises(InputError, match="views.json"):
+        O.run(tmp_path / "nowhere", root / "init", tmp_path / "three", ict_model_dir, None, s,
+              worker=GW.GeometryWorker(tmp_path / "nowhere", root / "init", ict_model_dir, s))
+    assert not (tmp_path / "three").exists()
 
 
 def test_geometry_first_aligns_every_view_and_fits_the_face(ict_model, ict_model_dir, misaligned, tmp_path):

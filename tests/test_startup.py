@@ -40,7 +40,8 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.texture.pipeline", ("open3d", "torch")),
     ("hifihead.head.pipeline", ("open3d", "torch")),
     ("hifihead.head.texturing", ("open3d", "torch")),
-    ("hifihead.fitting.optimize", ("numba",)),               # its visibility is render.zbuffer's
+    ("hifihead.fitting.optimize", ("numba", "open3d")),      # its visibility is render.zbuffer's
+    ("hifihead.fitting.geometry_worker", ("torch", "open3d")),   # forked before torch's import
     ("hifihead.refine.infer", ("open3d", "torch")),          # CPU inference: refine/forward.py
     ("hifihead.refine.package", ("torch",)),                 # the weights are npz arrays
     ("hifihead.devices", ("torch",)),

@@ -34,36 +34,30 @@ from the camera are switched off for that view.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .. import artefacts
 from ..devices import torch_device
 from ..errors import InputError
-from ..geometry import vertex_normals
 from ..model import package
 from ..render import deferred as D
 from . import appearance as A
 from . import crops as C
-from . import depth_refine
+from . import geometry_worker as GW
 from . import landmarks as LM
 from . import losses as Lo
 from . import quality as Q
-from . import vertex_refine
 from .adam import Adam
+from .optimize_inputs import (INIT_FORMAT, VIEWS_FORMAT, _fit_vector, load_inputs,  # noqa: F401 (re-exported)
+                              multiview_settings, single_view_settings, smile_score)
 from .settings import Settings
 
 FORMAT = "hifihead.optimize/1"
-VIEWS_FORMAT = "hifihead.views/1"
-INIT_FORMAT = "hifihead.fit-init/1"
 LOSS_NAMES = ("rgb", "depth", "identity", "landmarks", "shape_reg", "albedo_reg", "expression_reg")
 
 
@@ -171,7 +165,9 @@ def _landmark_model_points(model: package.MorphableModel, s: Settings):
 
 
 def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, device: torch.device,
-          n_components: int) -> Problem:
+          n_components: int, dq: list[Q.DepthQuality] | None = None) -> Problem:
+    """The renderer's and the losses' constants of the views; ``dq``: their depth qualities
+    (``geometry_worker.depth_qualities``; computed when None)."""
     ft = model.face_triangles()
     tris_full = np.asarray(model.triangles)[ft]
     lm_idx, lm_bary, lm_w0, lm_src = _landmark_model_points(model, s)
@@ -217,7 +213,8 @@ def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, d
     R0, t0 = poses[:, :3, :3], poses[:, :3, 3]
     centre_model = model.mean[face_v].mean(0)
     no_hair = [np.ones((S, S), bool) if v.hair_zone is None else ~v.hair_zone for v in views]
-    dq = [Q.depth_quality(v.depth, v.face_mask & keep, float(v.intrinsics[0])) for v, keep in zip(views, no_hair)]
+    if dq is None:
+        dq = GW.depth_qualities(views)
     scale = [np.full((S, S), Q.depth_weight(q, s.depth_noise_reference_mm)) for q in dq]
     return Problem(
         views=views, size=S, sub=sub, mean=mean, basis=basis, expr=expr,
@@ -616,13 +613,14 @@ def _pixels(pb: Problem, p: Params, alb_mean, alb_basis, vis: np.ndarray, whole_
 
 
 def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_basis, ident: IdentityTerm | None,
-                            geometry, progress=None) -> Result | None:
+                            geometry, progress=None, on_geometry=None) -> Result | None:
     """The default schedule (``Settings.geometry_first``), three phases on the same objective:
 
-    1. geometry: ``geometry(identity (K,), poses (B, 4, 4), expressions (B, E)) -> (identity,
-       poses, info, shared expression or None)``, the depth refinement with every view's pose
-       free, from fit-init's parameters (Gauss-Newton reaches the depth's optimum, which Adam's
-       150 steps did not);
+    1. geometry: ``geometry() -> (identity (K,), poses (B, 4, 4), info, shared expression or
+       None)``, the depth refinement with every view's pose free, from fit-init's parameters
+       (``geometry_worker.geometry_start``; Gauss-Newton reaches the depth's optimum, which
+       Adam's 150 steps did not); then ``on_geometry(poses, identity)`` with the values the
+       parameters hold (they stay fixed from here on);
     2. appearance, solved: albedo and light by alternating IRLS on the fixed geometry
        (``appearance.solve``; photometric term + albedo prior);
     3. appearance, polished: ``geometry_first.iterations`` Adam steps on albedo and light with
@@ -688,8 +686,7 @@ def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_b
 
     # 1. geometry
     tr = timers.start()
-    c_new, T_new, refine_info, e_new = geometry(p.identity.detach().cpu().numpy().astype(np.float64),
-                                                pose_matrices(pb, p), p.expression.detach().cpu().numpy())
+    c_new, T_new, refine_info, e_new = geometry()
     timers.add("refine", tr)
     if refine_info is None:
         return None
@@ -698,6 +695,8 @@ def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_b
         if e_new is not None:
             p.expression.copy_(torch.as_tensor(e_new, dtype=p.expression.dtype).expand_as(p.expression))
     set_poses(pb, p, T_new)
+    if on_geometry is not None:
+        on_geometry(pose_matrices(pb, p), p.identity.detach().cpu().numpy().astype(np.float64))
     geometry_cache.clear()
 
     # 2. appearance on the fixed geometry, solved
@@ -766,144 +765,24 @@ def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_b
 
 # --- the stage ---------------------------------------------------------------------------------
 
-def load_inputs(views_dir: Path, init_dir: Path, s: Settings) -> tuple[dict, dict, list[C.ViewCrop], list[str]]:
-    """views.json + fit-init.json -> the crops of the selected groups (fit-init poses)."""
-    vdoc = artefacts.read_json(views_dir / "views.json", VIEWS_FORMAT)
-    idoc = artefacts.read_json(init_dir / "fit-init.json", INIT_FORMAT)
-    poses = {p["group"]: p for p in idoc["poses"]}
-    notes = []
-    chosen = []
-    for v in vdoc["views"]:
-        g = v["group"]
-        if s.views is not None and g not in s.views:
-            continue
-        if g not in poses:
-            notes.append(f"view {g}: no fit-init pose, left out")
-            continue
-        chosen.append((v, poses[g]["model_to_camera"]))
-    if s.views is not None:
-        present = {v["group"] for v, _ in chosen}
-        notes += [f"view {g}: requested but not in the inputs" for g in s.views if g not in present]
-    if not chosen:
-        raise InputError(views_dir / "views.json", f"no usable view (requested {s.views or 'all'}; "
-                         f"fit-init has {sorted(poses)})")
-    crops = [C.load_view(views_dir, v, T, size=s.crop_size, scale=s.crop_scale, face_grow=s.depth_mask_grow,
-                         hair=s.facial_hair, hair_margin=s.facial_hair_margin) for v, T in chosen]
-    notes += [f"view {c.group}: {int(c.hair_mask.sum())} facial-hair pixels left out of the depth and RGB losses"
-              for c in crops if c.hair_mask is not None and c.hair_mask.any()]
-    return vdoc, idoc, crops, notes
-
-
-def single_view_settings(s: Settings, n_views: int) -> tuple[Settings, list[str]]:
-    """With one view (a still) nothing constrains the shape but that view's depth: switch
-    expression absorption on (``single_view.expressions``, unless expressions are set), multiply
-    the shape prior (shape_reg and the refinement's sigma^2) by ``single_view.prior`` and give
-    landmarks and identity their single-view weights."""
-    if n_views != 1:
-        return s, []
-    s = copy.deepcopy(s)
-    sv = s.single_view
-    notes = []
-    if not s.expressions and sv.expressions:
-        s.expressions = list(sv.expressions)
-        notes.append(f"one view: expressions {', '.join(s.expressions)} absorb a slight expression")
-    s.weights.shape_reg *= sv.prior
-    s.refine.sigma_mm *= math.sqrt(sv.prior)
-    s.weights.landmarks, s.weights.identity, s.identity_every = sv.landmarks, sv.identity, sv.identity_every
-    notes.append(f"one view: shape prior x {sv.prior:g}, landmark weight {sv.landmarks:g}, identity weight "
-                 f"{sv.identity:g} every {sv.identity_every} steps")
-    return s, notes
-
-
-# mouth landmarks the smile test reads: the corners, the upper lip (outer 48-54, inner 60-64);
-# the lower lip is left out (a beard hides it)
-SMILE_POINTS = np.r_[48:55, 60:65]
-
-
-def _mouth_features(P: np.ndarray, up: float) -> np.ndarray:
-    """(..., 68, >= 2) landmarks -> (..., 2 * len(SMILE_POINTS)) mouth points in a frame of the
-    eyes: origin at the outer eye corners' midpoint, x along 36 -> 45, unit = their distance,
-    y up (``up`` = -1 for image coordinates, y down; 1 for the model's)."""
-    P = np.asarray(P, np.float64)[..., :2]
-    a, b = P[..., 36, :], P[..., 45, :]
-    iod = np.linalg.norm(b - a, axis=-1)[..., None]
-    ex = (b - a) / iod
-    ey = np.stack([-ex[..., 1], ex[..., 0]], -1)
-    d = P[..., SMILE_POINTS, :] - ((a + b) / 2)[..., None, :]
-    u = np.einsum("...pk,...k->...p", d, ex) / iod
-    v = up * np.einsum("...pk,...k->...p", d, ey) / iod
-    return np.concatenate([u, v], -1)
-
-
-def smile_score(p68: np.ndarray, model: package.MorphableModel, identity: np.ndarray | None = None,
-                landmark_sd: float = 0.02) -> float:
-    """mouthSmile weight that a front view's 68 landmarks (68, 2; image px, y down) show against
-    the neutral face of ``identity`` (K,) (fit-init's; None: the mean face).
-
-    The upper mouth's points in the eyes' frame (``_mouth_features``) are explained, linearised
-    at that neutral face, by an identity change (prior N(0, 1) per mode: what fit-init's shape
-    may still be off by), landmark noise (``landmark_sd`` x the eye distance) and a weight e of
-    mouthSmile_L + mouthSmile_R; e is their generalised least-squares estimate (the identity's
-    covariance as noise): a wide or upturned mouth that an identity explains scores ~0, so a
-    smile is told from the identity's own mouth by its shape, not by a population z-score."""
-    lm = np.asarray(model.vertex_sets["landmarks68"])
-    B = np.asarray(model.identity[:, lm], np.float64)
-    ref = np.asarray(model.mean, np.float64)[lm]
-    if identity is not None:
-        ref = ref + np.tensordot(np.asarray(identity, np.float64), B[:len(identity)], axes=1)
-    names = model.expression_names
-    smile = sum(np.asarray(model.expressions[names.index(n)], np.float64)[lm] for n in ("mouthSmile_L", "mouthSmile_R"))
-    f0 = _mouth_features(ref, 1.0)
-    J_id = _mouth_features(ref[None] + B, 1.0) - f0             # (K, F): one sd of each mode
-    j_s = _mouth_features(ref + smile, 1.0) - f0                # (F,): weight 1 of both smiles
-    r = _mouth_features(p68, -1.0) - f0
-    if not np.isfinite(r).all():
-        return float("nan")
-    cov = J_id.T @ J_id + landmark_sd ** 2 * np.eye(len(f0))
-    ci = np.linalg.solve(cov, np.stack([j_s, r], 1))
-    return float(j_s @ ci[:, 1] / (j_s @ ci[:, 0]))
-
-
-def multiview_settings(s: Settings, views: list[C.ViewCrop], model: package.MorphableModel,
-                       identity: np.ndarray) -> tuple[Settings, list[str]]:
-    """With several views and no ``expressions`` set, ``absorb_expressions`` are on (prior
-    ``weights.expression_reg``) when the front view's landmarks show a smile against fit-init's
-    neutral face ``identity`` (``smile_score``, the mouthSmile weight they show, above
-    ``absorb_smile_weight``): it then moves expression weights, not the identity (the output
-    mesh stays neutral). Off for a neutral mouth: the expression shapes would otherwise
-    soak up identity."""
-    if len(views) < 2 or s.expressions or not s.absorb_expressions:
-        return s, []
-    front = next((v for v in views if v.group == "front"), views[0])
-    z = smile_score(front.p68, model, identity)
-    if not z > s.absorb_smile_weight:
-        return s, []
-    s = copy.deepcopy(s)
-    s.expressions = list(s.absorb_expressions)
-    return s, [f"landmarks show a smile (mouthSmile {z:.2f}): expressions {', '.join(s.expressions)} absorb it "
-               f"(prior {s.weights.expression_reg:g})"]
-
-
-def _fit_vector(values, n: int) -> np.ndarray:
-    out = np.zeros(n)
-    if values:
-        v = np.asarray(values, np.float64)[:n]
-        out[: len(v)] = v
-    return out
-
-
 def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None,
-        s: Settings, progress=None) -> dict:
-    """Run the optimisation and write OUT atomically (layout: ``stages/optimize.py``)."""
-    if s.threads == 1:          # numpy's BLAS too (the depth refinement's products)
-        from .init_pipeline import _one_blas_thread
-        with _one_blas_thread():
-            return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress)
-    return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress)
+        s: Settings, progress=None, worker: GW.GeometryWorker | None = None) -> dict:
+    """Run the optimisation and write OUT atomically (layout: ``stages/optimize.py``).
+    ``worker``: a ``geometry_worker.GeometryWorker`` started on the same arguments (the stage
+    starts it before importing torch); closed here."""
+    try:
+        if s.threads == 1:          # numpy's BLAS too (the depth refinement's products)
+            from .init_pipeline import _one_blas_thread
+            with _one_blas_thread():
+                return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress, worker)
+        return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress, worker)
+    finally:
+        if worker is not None:
+            worker.close()
 
 
 def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None,
-         s: Settings, progress=None) -> dict:
+         s: Settings, progress=None, worker: GW.GeometryWorker | None = None) -> dict:
     from . import optimize_outputs as O
 
     t0 = time.perf_counter()
@@ -913,18 +792,10 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
         device = torch_device(s.device)
     except ValueError as e:
         raise InputError(Path("settings: device"), str(e)) from None
-    vdoc, idoc, views, notes = load_inputs(Path(views_dir), Path(init_dir), s)
-    s, single_notes = single_view_settings(s, len(views))
-    model = package.load(model_dir)
-    s, multi_notes = multiview_settings(s, views, model, np.asarray(idoc["shape"]["identity"] or [], np.float64))
-    notes += single_notes + multi_notes
-    basis = idoc["shape"].get("basis")
-    if basis and basis != model.manifest.get("name"):
-        raise InputError(Path(init_dir) / "fit-init.json",
-                         f"its identity coefficients are for the basis {basis!r}, not {model.manifest.get('name')!r} "
-                         f"({model_dir}): run fit-init with the same --model")
-    K = model.identity.shape[0] if s.shape_components is None else min(s.shape_components, model.identity.shape[0])
-    identity0 = _fit_vector(idoc["shape"]["identity"], K)
+    inputs = GW.read_inputs(Path(views_dir), Path(init_dir), Path(model_dir), s)
+    vdoc, idoc, views, notes, s, model = (inputs.vdoc, inputs.idoc, inputs.views, inputs.notes, inputs.settings,
+                                          inputs.model)
+    K, identity0 = inputs.n_components, inputs.identity0
 
     alb_mean = alb_basis = None
     alb = None
@@ -945,8 +816,9 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             alb_mean = torch.tensor(tex, **f32)
         else:
             notes.append("no albedo model and no fit-init texture: grey albedo")
+    dq = GW.depth_qualities(views)
     try:
-        pb = setup(views, model, s, device, K)
+        pb = setup(views, model, s, device, K, dq)
     except ValueError as e:
         raise InputError(Path(model_dir), str(e)) from None
     params = Params(identity0, albedo0, len(views), 0 if pb.expr is None else pb.expr.shape[0], device)
@@ -965,86 +837,33 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             notes.append(f"identity network {s.identity_network!r} unavailable, identity loss off ({e})")
     t_ident = time.perf_counter() - t_id
     t_setup = time.perf_counter() - t0
-    refine_fn = None
-    if s.refine.iterations > 0 and s.weights.depth > 0 and pb.expr is not None and len(views) == 1:
-        notes.append("depth refinement skipped: a single view with expressions on (its prior comes from single_view)")
-    elif s.refine.iterations > 0 and s.weights.depth > 0:
-        used = {v["group"]: v for v in vdoc["views"]}
-        entries = [used[v.group] for v in views]
-        front_i = next((i for i, v in enumerate(views) if v.group == "front"), 0)
-
-        # MAP: the prior's weight sigma^2 grows with the front view's estimated depth noise
-        # and with the samples one quantisation terrace holds (the refinement samples the depth at
-        # about max(voxel, depth pixel) spacing; an effective sample count, as the Adam term's)
-        fq = pb.depth_quality[front_i]
-        q = fq.sigma_mm
-        rs = copy.deepcopy(s.refine)
-        rs.sigma_mm *= max(1.0, q / s.depth_noise_reference_mm) if math.isfinite(q) else 1.0
-        ve = used[views[front_i].group]
-        Kd = ve.get("depth_intrinsics") or ve["color_intrinsics"]
-        spacing = max(s.refine.voxel_mm, float(np.median(views[front_i].depth[views[front_i].depth > 0])) * 1e3 / Kd["fx"]
-                      if (views[front_i].depth > 0).any() else 0.0)
-        rs.sigma_mm *= math.sqrt(max(1.0, fq.terrace_mm / spacing))
-
-        expr_basis = None
-        if pb.expr is not None:
-            expr_basis = model.expressions[[model.expression_names.index(e) for e in s.expressions]]
-
-        def refine_fn(c, T, e, views_move=None):
-            # with facial hair, refine.hair_rounds in a row: the hair's model vertices come from
-            # projecting the model at its pose, which fit-init can leave far off (9 mm)
-            rounds = rs.hair_rounds if any(v.hair_zone is not None for v in views) else 1
-            out = (c, T, None, None)
-            for i in range(rounds):
-                if out[3] is not None:
-                    e = np.broadcast_to(out[3], e.shape)
-                r = refine_once(out[0], out[1], e, views_move, coarse=i == 0)   # later rounds start at a fit
-                if r[2] is None:        # this round could not run: keep the last that did
-                    break
-                out = r
-                out[2]["rounds"] = i + 1
-            return out
-
-        def refine_once(c, T, e, views_move=None, coarse=True):
-            exclude = bound = None
-            if any(v.hair_zone is not None for v in views):
-                X = model.shape(c)
-                near_hair = partial(depth_refine.hair_vertices, X, vertex_normals(X, np.asarray(model.triangles)), T,
-                                    np.stack([v.intrinsics for v in views]), [v.hair_zone for v in views])
-                exclude = near_hair(rs.hair_margin_mm * 1e-3)
-                if rs.hair_bound_mm > 0:
-                    bound = near_hair(rs.hair_bound_mm * 1e-3)
-            call = dataclasses.replace(rs, views_move=rs.views_move if views_move is None else views_move,
-                                       coarse_iterations=rs.coarse_iterations if coarse else 0)
-            try:
-                r = depth_refine.refine(model, Path(views_dir), entries, T, front_i, c, call,
-                                        drop=[v.hair_mask_depth for v in views], exclude=exclude,
-                                        noise_mm=q if exclude is not None else None,   # outliers: hair
-                                        outer_bound=bound,
-                                        expressions=None if expr_basis is None else (expr_basis, e.mean(0)),
-                                        steps_mm=[dq.step_mm for dq in pb.depth_quality])
-            except InputError as err:       # e.g. depth almost all holes: keep Adam's result
-                notes.append(f"depth refinement skipped: {err}")
-                return c, T, None, None
-            return r.identity, r.poses, r.info, r.expression
+    refine_fn = GW.make_refine(model, Path(views_dir), vdoc, views, s, dq, notes)
     res = None
-    hair = any(v.hair_mask is not None and v.hair_mask.any() for v in views)
-    geometry_first = s.geometry_first.enabled and refine_fn is not None
-    if geometry_first and hair and not s.geometry_first.facial_hair:
-        notes.append("geometry first: facial hair found, the joint Adam schedule instead")
-        geometry_first = False
-    if geometry_first:
-        res = optimise_geometry_first(pb, params, s, alb_mean, alb_basis, ident,
-                                      lambda c, T, e: refine_fn(c, T, e, views_move=True), progress=progress)
+    vertex_done = None
+    if GW.geometry_first(s, views, refine_fn, notes):
+        start = GW.geometry_start(inputs)
+        if worker is not None:
+            def geometry():
+                r = worker.geometry(start, notes)
+                return refine_fn(*start, views_move=True) if r is None else r   # the worker saw another plan
+            on_geometry = worker.fixed
+        else:
+            def geometry():
+                return refine_fn(*start, views_move=True)
+            on_geometry = None
+        res = optimise_geometry_first(pb, params, s, alb_mean, alb_basis, ident, geometry, progress=progress,
+                                      on_geometry=on_geometry)
         if res is None:             # the depth refinement could not run (its note says why)
             notes.append("geometry first: no depth refinement, the joint Adam schedule instead")
             refine_fn = None
+        elif worker is not None:
+            vertex_done = worker.vertex_refinement()
     if res is None:
         res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress, refine=refine_fn)
     tv = time.perf_counter()
-    res.identity_offset, res.vertex_refine, vr_notes = vertex_refine.after_optimize(
-        model, Path(views_dir), vdoc, views, res.poses, res.params.identity.detach().cpu().numpy().astype(np.float64),
-        pb.depth_quality, s, res.refine)
+    res.identity_offset, res.vertex_refine, vr_notes = vertex_done or GW.vertex_refinement(
+        inputs, Path(views_dir), res.poses, res.params.identity.detach().cpu().numpy().astype(np.float64),
+        pb.depth_quality, res.refine)
     res.timings["vertex_refine_s"] = time.perf_counter() - tv
     res.notes[:0] = notes + vr_notes
     res.timings["setup_s"] = t_setup

@@ -106,7 +106,7 @@ def quality(pb, res, ident: np.ndarray, init_ident, s) -> dict:
     reprojection error of the final fit and of fit-init's parameters, the identity coefficients'
     size in sd, each view's depth quality and the MAP depth weight it got."""
     from . import quality as Q
-    from .optimize import _fit_vector
+    from .optimize_inputs import _fit_vector
 
     B = len(pb.views)
     det = np.stack([v.p68 for v in pb.views])

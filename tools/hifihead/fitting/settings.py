@@ -118,6 +118,9 @@ class GeometryFirst:
     identity_every: int = 10             # identity-network gradient refreshed every k steps
     facial_hair: bool = True             # also when facial hair was found (with refine.hair_bound_mm
                                          # 0 the chin settled on the beard: test scene 1.68 mm)
+    worker: bool = True                  # the geometry (Gauss-Newton, then the vertex refinement) in a
+                                         # second process beside torch's import and the appearance
+                                         # (fitting/geometry_worker.py; false: all in one process)
 
 
 @dataclass

@@ -92,7 +92,7 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     import yaml
 
     from ..errors import InputError
-    from ..fitting import optimize as opt
+    from ..fitting import geometry_worker
     from ..fitting import settings as S
     from ..malloc import keep_large_blocks
 
@@ -124,7 +124,12 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
                               if history[k] and history[k][-1] == history[k][-1])
             print(f"iteration {it}: {parts}", file=sys.stderr, flush=True)
 
-    doc = opt.run(views, init, out, model_dir, albedo_dir, settings, progress=progress)
+    # the geometry's second process starts before torch's import (~2 s), which it runs beside
+    worker = geometry_worker.GeometryWorker(views, init, model_dir, settings) \
+        if geometry_worker.worth_starting(settings) else None
+    from ..fitting import optimize as opt
+
+    doc = opt.run(views, init, out, model_dir, albedo_dir, settings, progress=progress, worker=worker)
     fl = doc["final_losses"]
     cos = doc["identity_cosine"]
     cos_s = "n/a" if cos["final"] is None else f"{cos['init']:.3f} -> {cos['final']:.3f}"
