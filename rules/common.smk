@@ -76,7 +76,7 @@ def ict_source():
     src = config["model"]["ict_source"]
     if src != "auto":
         return src
-    from hifihead.model.ict import locate_source
+    from hifihead.model.ict_source import locate_source
     return str(locate_source(Path(workflow.basedir)))
 
 
