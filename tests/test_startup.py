@@ -107,3 +107,10 @@ def test_mediapipe_comes_without_matplotlib():
     loaded = _loaded_after(code)
     assert "mediapipe" in loaded and "matplotlib" not in loaded, loaded
     assert "matplotlib" in _loaded_after("from hifihead.mp import mp\nimport matplotlib.pyplot as plt\nassert plt.figure")
+
+
+def test_the_snakefiles_helpers_import_no_numpy():
+    # rules/common.smk asks ict_source while Snakemake parses the workflow (every run, dry or not)
+    probe = ("import sys\nfrom hifihead.model.ict_source import locate_source\n"
+             "assert 'numpy' not in sys.modules and 'scipy' not in sys.modules, sorted(sys.modules)")
+    assert _loaded_after(probe) == []
