@@ -69,6 +69,7 @@ optimize:
     enabled: true          # false: the joint Adam loop of `iterations` steps (slower)
     iterations: 20         # Adam steps of the polish
     facial_hair: true      # also for captures with facial hair (false: they take the joint loop)
+    worker: true           # the geometry in a second process beside torch's import (false: one process)
   iterations: 150          # joint Adam steps (geometry_first.enabled false)
   lr: 0.05                 # Adam, x lr_decay every lr_decay_every steps (paper)
   crop_size: 300
