@@ -23,6 +23,7 @@ import dataclasses
 import math
 import multiprocessing
 import sys
+import time
 import traceback
 from functools import partial
 from pathlib import Path
@@ -205,22 +206,27 @@ def _work(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -
 
 
 def _geometry(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -> None:
+    t0 = time.perf_counter()
     inputs = read_inputs(views_dir, init_dir, model_dir, s)
     dq = depth_qualities(inputs.views)
     notes: list[str] = []
     refine = make_refine(inputs.model, views_dir, inputs.vdoc, inputs.views, inputs.settings, dq, notes)
     if not geometry_first(inputs.settings, inputs.views, refine, []):
-        conn.send(("geometry", None, None, notes))
+        conn.send(("geometry", None, None, notes, {}))
         return
+    t1 = time.perf_counter()
     start = geometry_start(inputs)
     result = refine(*start, views_move=True)
-    conn.send(("geometry", start, result, notes))
+    t2 = time.perf_counter()
+    conn.send(("geometry", start, result, notes, {"worker_inputs_s": t1 - t0, "worker_refine_s": t2 - t1}))
     if result[2] is None:
         return
     msg = conn.recv()
     if msg[0] != "poses":
         return
-    conn.send(("vertex", vertex_refinement(inputs, views_dir, msg[1], msg[2], dq, result[2])))
+    t3 = time.perf_counter()
+    vertex = vertex_refinement(inputs, views_dir, msg[1], msg[2], dq, result[2])
+    conn.send(("vertex", vertex, {"worker_poses_wait_s": t3 - t2, "worker_vertex_refine_s": time.perf_counter() - t3}))
 
 
 class GeometryWorker:
@@ -234,6 +240,7 @@ class GeometryWorker:
         self._proc.start()
         child.close()
         self._waiting_for_poses = self._vertex_pending = False
+        self.timings: dict[str, float] = {}       # the worker's own seconds per phase
 
     def _recv(self, kind: str):
         try:
@@ -255,8 +262,9 @@ class GeometryWorker:
         """The refinement's result from ``start`` (identity, poses, expressions), as ``make_refine``'s
         function returns it; its notes are appended to ``notes``. None when the worker found the
         geometry-first schedule not to apply."""
-        _, got_start, result, worker_notes = self._recv("geometry")
+        _, got_start, result, worker_notes, timings = self._recv("geometry")
         notes.extend(worker_notes)
+        self.timings.update(timings)
         if result is None:
             return None
         if not all(np.array_equal(a, b) for a, b in zip(start, got_start)):
@@ -278,7 +286,9 @@ class GeometryWorker:
         if not self._vertex_pending:
             return None
         self._vertex_pending = False
-        return self._recv("vertex")[1]
+        _, result, timings = self._recv("vertex")
+        self.timings.update(timings)
+        return result
 
     def close(self) -> None:
         """Stop the worker (if it still runs) and wait for it."""

@@ -868,5 +868,7 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
     res.notes[:0] = notes + vr_notes
     res.timings["setup_s"] = t_setup
     res.timings["identity_setup_s"] = t_ident
+    if worker is not None:
+        res.timings.update(worker.timings)
     return O.write(out, Path(views_dir), Path(init_dir), Path(model_dir), albedo_dir, vdoc, idoc, model, alb, pb,
                    res, s, t0)
