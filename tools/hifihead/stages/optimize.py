@@ -64,7 +64,9 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     loss term (--set geometry_first.enabled=false: the joint Adam loop of `iterations` steps,
     lr 0.05 x 0.9 every 10, then the Gauss-Newton refinement; --set refine.iterations=0
     switches the Gauss-Newton step off); last, a regularised per-vertex refinement of the face
-    toward that depth beyond the basis (--no-vertex-refine switches it off).
+    toward that depth beyond the basis (--no-vertex-refine switches it off). The Gauss-Newton
+    and the vertex refinement run in a second process beside torch's import and the appearance
+    fit (the same results; --set geometry_first.worker=false keeps one process).
 
     Settings: the defaults (hifihead/fitting/settings.py), then the 'optimize:' section of
     --config, then each --set (e.g. --set weights.identity=0 --set views=front --set
