@@ -137,12 +137,19 @@ def terrace_step(values_mm: np.ndarray, smooth_mm: np.ndarray | None = None, lo_
         return 0.0
     q = np.arange(lo_mm, hi_mm + 1e-9, 0.02)
 
-    def coherence(x: np.ndarray) -> np.ndarray:
+    def coherence(x: np.ndarray, rows: int = 8) -> np.ndarray:
         # the phase in cycles, reduced to [0, 1) in float64, then float32 cos / sin (numpy's SIMD
-        # loops): 5x faster than complex128 exp on (Q, M), the coherences within ~1e-8 of it
-        cyc = (x[None] - x.mean()) / q[:, None]
-        theta = (2 * np.pi * (cyc - np.floor(cyc))).astype(np.float32)
-        return np.hypot(np.cos(theta).mean(axis=1, dtype=np.float64), np.sin(theta).mean(axis=1, dtype=np.float64))
+        # loops): 5x faster than complex128 exp on (Q, M), the coherences within ~1e-8 of it;
+        # ``rows`` periods at a time keep the (rows, M) temporaries in cache (2x faster, the
+        # same values: each period's mean is its own row's)
+        x = x - x.mean()
+        out = np.empty(len(q))
+        for i in range(0, len(q), rows):
+            cyc = x[None] / q[i:i + rows, None]
+            theta = (2 * np.pi * (cyc - np.floor(cyc))).astype(np.float32)
+            out[i:i + rows] = np.hypot(np.cos(theta).mean(axis=1, dtype=np.float64),
+                                       np.sin(theta).mean(axis=1, dtype=np.float64))
+        return out
 
     R = coherence(z)
     if smooth_mm is not None:
