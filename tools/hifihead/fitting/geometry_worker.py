@@ -10,10 +10,10 @@ longer branch instead of the sum. The worker is started before torch is imported
 (the refinements import it where they run), so the stage process does not pay Open3D's
 import either when the worker does the geometry.
 
-Protocol (one pipe): worker -> ("geometry", start, result, notes); stage -> ("poses", poses,
-identity) with the values the stage holds after setting the refinement's result (float32
-parameters), or ("stop",); worker -> ("vertex", result). A failure in the worker is ("error",
-...), raised again in the stage as the same kind of error.
+Protocol (one pipe): worker -> ("geometry", start, result, notes, seconds); stage -> ("poses",
+poses, identity) with the values the stage holds after setting the refinement's result
+(float32 parameters), or ("stop",); worker -> ("vertex", result, seconds). A failure in the
+worker is ("error", ...), raised again in the stage as the same kind of error.
 """
 
 from __future__ import annotations
