@@ -10,7 +10,8 @@ longer branch instead of the sum. The worker is started before torch is imported
 (the refinements import it where they run), so the stage process does not pay Open3D's
 import either when the worker does the geometry.
 
-Protocol (one pipe): worker -> ("geometry", start, result, notes, seconds); stage -> ("poses",
+Protocol (one pipe): worker -> ("qualities", depth qualities) as soon as it has them (the stage
+takes them instead of computing them again), then ("geometry", start, result, notes, seconds); stage -> ("poses",
 poses, identity) with the values the stage holds after setting the refinement's result
 (float32 parameters), or ("stop",); worker -> ("vertex", result, seconds). A failure in the
 worker is ("error", ...), raised again in the stage as the same kind of error.
@@ -209,6 +210,7 @@ def _geometry(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Setting
     t0 = time.perf_counter()
     inputs = read_inputs(views_dir, init_dir, model_dir, s)
     dq = depth_qualities(inputs.views)
+    conn.send(("qualities", dq))
     notes: list[str] = []
     refine = make_refine(inputs.model, views_dir, inputs.vdoc, inputs.views, inputs.settings, dq, notes)
     if not geometry_first(inputs.settings, inputs.views, refine, []):
@@ -257,6 +259,11 @@ class GeometryWorker:
         if msg[0] != kind:
             raise RuntimeError(f"optimize's geometry process sent {msg[0]!r}, expected {kind!r}")
         return msg
+
+    def depth_qualities(self) -> list[Q.DepthQuality]:
+        """The views' depth qualities (``depth_qualities``), as the worker computed them from the
+        same inputs: first of its messages, so call it before ``geometry``."""
+        return self._recv("qualities")[1]
 
     def geometry(self, start: tuple[np.ndarray, np.ndarray, np.ndarray], notes: list[str]):
         """The refinement's result from ``start`` (identity, poses, expressions), as ``make_refine``'s

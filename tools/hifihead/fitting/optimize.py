@@ -816,7 +816,7 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             alb_mean = torch.tensor(tex, **f32)
         else:
             notes.append("no albedo model and no fit-init texture: grey albedo")
-    dq = GW.depth_qualities(views)
+    dq = GW.depth_qualities(views) if worker is None else worker.depth_qualities()
     try:
         pb = setup(views, model, s, device, K, dq)
     except ValueError as e:
