@@ -103,7 +103,7 @@ def test_patches_are_centred_in_the_face():
 
 def small_settings(**kw) -> train.TrainSettings:
     return train.TrainSettings(**{"budget_s": 300, "max_steps": 30, "patch": 32, "batch": 4, "bank": 64, "threads": 1,
-                                  "patches_per_head": 16, "refresh_every": 10, "data_share": 1.0, "lr": 2e-3, "log_every": 10,
+                                  "patches_per_head": 16, "refresh_every": 10, "fixed_refresh_every": 10, "data_share": 1.0, "lr": 2e-3, "log_every": 10,
                                   "albedo_net": SMALL_A, "normal_net": SMALL_N, "discriminator_width": 8,
                                   "discriminator_layers": 2, **kw})
 
@@ -142,6 +142,23 @@ def test_training_is_deterministic_and_lowers_l1(trained):
     assert {"albedo_gan", "albedo_d", "albedo_detail", "normal_detail"} <= set(again.history[0])
     for p, q in zip(again.albedo.parameters(), first.albedo.parameters()):
         assert torch.equal(p, q)
+
+
+def test_fixed_length_training_refreshes_heads_by_steps_not_time():
+    # a time share no run can meet: a fixed-length run takes its heads on schedule all the same
+    # (2 to fill the bank, then steps 3 and 6), so its length and data do not depend on the machine
+    face, regions = face_and_regions()
+    s = small_settings(max_steps=7, fixed_refresh_every=3, data_share=0.0, w_gan_albedo=0, w_gan_normal=0,
+                       w_detail_albedo=0)
+    runs = [train.train(store_of(synthetic_heads(4)), regions, face, degrade.blur(4), s) for _ in range(2)]
+    assert [r.heads_seen for r in runs] == [4, 4]
+    for p, q in zip(runs[0].albedo.parameters(), runs[1].albedo.parameters()):
+        assert torch.equal(p, q)
+    # without a fixed length the time share rules: none after the bank is filled
+    budget = train.train(store_of(synthetic_heads(4)), regions, face, degrade.blur(4),
+                         small_settings(max_steps=None, budget_s=3.0, data_share=0.0, refresh_every=1,
+                                        w_gan_albedo=0, w_gan_normal=0, w_detail_albedo=0))
+    assert budget.heads_seen == 2
 
 
 def test_tiled_inference_matches_whole_map(trained):

@@ -13,10 +13,12 @@ see what they draw from the noise. The normal net sees the albedo net's
 
 Data: augmented heads (``augment.augmented_head``) degraded by the regional fit
 (``degrade``) are cut into face patches (``patches.PatchBank``); a new head replaces the
-oldest patches every ``refresh_every`` steps, as long as making heads (the regional fit of
-each costs seconds) stays under ``data_share`` of the time. Deterministic for a given number
-of steps with ``data_share`` 1 (seeded numpy and torch, one thread count); otherwise the
-heads' timing, and a wall-clock budget, make runs differ.
+oldest patches. A run of fixed length (``max_steps``) takes a new head every
+``fixed_refresh_every`` steps, a schedule of steps only, so it is deterministic (seeded numpy
+and torch, one thread count) on any machine as long as the wall-clock budget does not stop it
+first. A budget-limited run (no ``max_steps``) takes one every ``refresh_every`` steps as long
+as making heads (the regional fit of each costs seconds) stays under ``data_share`` of the
+time: the heads' timing then decides, and runs differ.
 """
 
 from __future__ import annotations
@@ -58,8 +60,10 @@ class TrainSettings:
                                       # truth's: each unit of it costs PSNR, see docs/refine.md)
     bank: int = 384                   # patches held
     patches_per_head: int = 48
-    refresh_every: int = 6            # steps between new augmented heads ...
+    refresh_every: int = 6            # budget-limited runs: steps between new augmented heads ...
     data_share: float = 0.35          # ... while making heads has taken less than this share of the time
+    fixed_refresh_every: int = 16     # runs of max_steps: steps between new heads, whatever the time
+                                      # (about the heads the time share gave: 13 in 200 steps)
     seed: int = 0
     threads: int = 1                  # 2 threads on a loaded 2-core machine run ~10x slower (spinning)
     log_every: int = 10
@@ -198,6 +202,13 @@ class _Pair:
         return pred.detach(), {"l1": l1.item(), **{k: v.item() for k, v in terms.items()}, **row}
 
 
+def _refresh(s: TrainSettings, step: int, data_s: float, elapsed_s: float) -> bool:
+    """Whether a new augmented head enters the bank before ``step`` (module docstring)."""
+    if s.max_steps is not None:
+        return step % s.fixed_refresh_every == 0
+    return step % s.refresh_every == 0 and data_s < s.data_share * elapsed_s
+
+
 def train(store: MapStore, regions: np.ndarray, face: np.ndarray, degrade: Degradation,
           settings: TrainSettings = TrainSettings(),
           report: Callable[[dict], None] = lambda row: None) -> TrainResult:
@@ -228,7 +239,7 @@ def train(store: MapStore, regions: np.ndarray, face: np.ndarray, degrade: Degra
     while bank.filled < min(s.bank, 2 * s.patches_per_head):
         add_head()
     while time.perf_counter() - t0 < s.budget_s and (s.max_steps is None or step < s.max_steps):
-        if step and step % s.refresh_every == 0 and data_s < s.data_share * (time.perf_counter() - t0):
+        if step and _refresh(s, step, data_s, time.perf_counter() - t0):
             add_head()
         b = torch.from_numpy(bank.batch(s.batch, rng))
         mask = b[:, P.MASK]
