@@ -23,6 +23,18 @@ def srgb_decode(encoded: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, np.power((x + 0.055) / 1.055, 2.4)).astype(x.dtype)
 
 
+def srgb_decode_8bit(image: np.ndarray) -> np.ndarray:
+    """8-bit sRGB values 0..255 (..., C) -> linear float32 (..., C), ``srgb_decode(image / 255)``:
+    uint8 images take the same values from a 256-entry table (no power function per pixel)."""
+    image = np.asarray(image)
+    if image.dtype == np.uint8:
+        return _U8_TO_LINEAR[image]
+    return srgb_decode(image.astype(np.float32) / 255.0)
+
+
 def luminance(rgb: np.ndarray) -> np.ndarray:
     """Relative luminance (...,) of linear sRGB (..., 3+)."""
     return np.asarray(rgb)[..., :3] @ np.array([0.2126, 0.7152, 0.0722])
+
+
+_U8_TO_LINEAR = srgb_decode(np.arange(256, dtype=np.float32) / 255.0)

@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import artefacts
 from ..capture.camera import Intrinsics
-from ..color import srgb_decode, srgb_encode
+from ..color import srgb_decode_8bit, srgb_encode
 from ..errors import InputError
 from ..geometry import vertex_normals
 from ..model import package
@@ -87,7 +87,7 @@ def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
         img = artefacts.read_image(views_dir / v["color"])
         if img.ndim != 3 or img.shape[0] != K.height or img.shape[1] != K.width:
             raise InputError(views_dir / v["color"], f"image shape {img.shape} does not match its intrinsics")
-        lin = srgb_decode(img[..., :3].astype(np.float32) / 255.0)
+        lin = srgb_decode_8bit(img[..., :3])
         R, t = T[:3, :3], T[:3, 3]
         texels = (P_model @ R.T + t, N_model @ R.T)
         col, w, pix = texture_init.unwrap_view(V @ R.T + t, None, model.triangles, layout, lin, K, texels=texels)

@@ -31,7 +31,7 @@ import numpy as np
 
 from .. import artefacts
 from ..capture.camera import Intrinsics
-from ..color import srgb_decode
+from ..color import srgb_decode_8bit
 from ..errors import InputError
 from ..geometry import vertex_normals
 from ..render.raycast import camera_rays, interpolate, raycast
@@ -223,7 +223,7 @@ def _cues(view: View, head: Head, person_prob: np.ndarray, px: HeadPixels) -> _C
     pts, part = px.points, px.part
     skinlike_part = np.isin(part, SKIN_PARTS)
 
-    linear = srgb_decode(view.color.reshape(-1, 3).astype(np.float32) / 255.0)
+    linear = srgb_decode_8bit(view.color.reshape(-1, 3))
     # colours compared de-lit: on the head by the SH irradiance at its normals (so a shadowed
     # cheek stays skin), elsewhere by the light's constant term
     irr = np.broadcast_to(np.maximum(view.sh[0], 0.05), (H * W, 3)).copy()

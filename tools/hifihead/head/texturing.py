@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from .. import artefacts
-from ..color import srgb_decode, srgb_encode
+from ..color import srgb_decode_8bit, srgb_encode
 from ..errors import InputError
 from ..model import package
 from ..parallel import one_blas_thread
@@ -86,7 +86,7 @@ def find_maps(maps: Path) -> Maps:
                 raise InputError(maps / f"{n}.exr", f"normal map is {shapes[n][0]} px, the albedo {r} px")
             albedo_png, normal_png = _same_size_png(maps / f"{a}.png", r), _same_size_png(maps / f"{n}.png", r)
             if albedo_png is not None:
-                albedo = srgb_decode(artefacts.read_image(albedo_png)[..., :3].astype(np.float32) / 255)
+                albedo = srgb_decode_8bit(artefacts.read_image(albedo_png)[..., :3])
             else:
                 albedo = np.clip(artefacts.read_exr(maps / f"{a}.exr")[..., :3], 0, 1).astype(np.float32)
             normal = None

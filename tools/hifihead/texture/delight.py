@@ -26,7 +26,7 @@ import numpy as np
 
 from .. import artefacts
 from ..capture.camera import Intrinsics
-from ..color import luminance, srgb_decode
+from ..color import luminance, srgb_decode_8bit
 from ..errors import InputError
 from ..fitting import texture_init as T
 from ..geometry import vertex_normals
@@ -135,7 +135,7 @@ def delit_unwraps(views_dir: Path, views_doc: dict, optimize_doc: dict, model: M
         img = artefacts.read_image(views_dir / v["color"])
         if img.ndim != 3 or img.shape[0] != K.height or img.shape[1] != K.width:
             raise InputError(views_dir / v["color"], f"image shape {img.shape} does not match its intrinsics")
-        lin = srgb_decode(img[..., :3].astype(np.float32) / 255.0)
+        lin = srgb_decode_8bit(img[..., :3])
         Vc = V @ R.T + t
         seen_by_camera = T.view_visibility(Vc, model.triangles, K)
         pts2d = np.array([[np.nan, np.nan] if p is None else p for p in v["landmarks"]["points2d"]], np.float64)
