@@ -247,9 +247,7 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
             for J, pts, nn, gg in ((P1, q1, n1, g1), (P2, Gk, n2, g2)):
                 rows = np.flatnonzero(gg > 0)
                 Jg = np.hstack([-np.cross(pts[rows] - o, nn[rows]), -nn[rows]])
-                Jv = J[:, 6:].reshape(len(J), free, 6)            # a view: group g's 6 columns at [:, g - 1]
-                assert np.may_share_memory(Jv, J)
-                Jv[rows, gg[rows] - 1] = Jg
+                J[rows[:, None], 6 * gg[rows, None] + np.arange(6)] = Jg     # group g's 6 columns
         r2 = -((P - Gk) * n2).sum(axis=1)
         history.append(1e3 * float(np.abs(r2).mean()) if len(r2) else float("nan"))
         w1 = reverse_weight * l1_delta_m / np.sqrt(r1 ** 2 + l1_delta_m ** 2)
