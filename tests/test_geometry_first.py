@@ -111,17 +111,18 @@ def test_geometry_worker_gives_the_single_process_result(ict_model, ict_model_di
     root, *_ = misaligned
     s = _settings(iterations=20)
     one = O.run(root / "views", root / "init", tmp_path / "one", ict_model_dir, None, s)
-    worker = GW.GeometryWorker(root / "views", root / "init", ict_model_dir, s)
+    worker = GW.GeometryWorker(ict_model_dir, s)
     two = O.run(root / "views", root / "init", tmp_path / "two", ict_model_dir, None, s, worker=worker)
     assert not worker._proc.is_alive()
     for key in ("shape", "views_used", "refine", "final_losses"):
         assert one[key] == two[key], key
     for name in ("mesh.ply", "mesh_front.ply", "identity_offset.npy", "albedo.exr"):
         assert (tmp_path / "one" / name).read_bytes() == (tmp_path / "two" / name).read_bytes(), name
+    idle = GW.GeometryWorker(ict_model_dir, s)
     with pytest.raises(InputError, match="views.json"):
-        O.run(tmp_path / "nowhere", root / "init", tmp_path / "three", ict_model_dir, None, s,
-              worker=GW.GeometryWorker(tmp_path / "nowhere", root / "init", ict_model_dir, s))
+        O.run(tmp_path / "nowhere", root / "init", tmp_path / "three", ict_model_dir, None, s, worker=idle)
     assert not (tmp_path / "three").exists()
+    assert idle._proc.exitcode == 0       # it saw the pipe close and ended (not terminated after a wait)
 
 
 def test_geometry_first_aligns_every_view_and_fits_the_face(ict_model, ict_model_dir, misaligned, tmp_path):

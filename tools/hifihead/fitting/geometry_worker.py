@@ -5,20 +5,22 @@ come from the depth alone: the Gauss-Newton refinement (``depth_refine``) from f
 and at the end the per-vertex refinement (``vertex_refine``) on the poses and identity it
 left; neither needs torch. So ``GeometryWorker`` runs them in a second process while the stage
 imports torch (~2 s), sets up the renderer and fits albedo and light: the same computation on
-the same inputs (the worker reads them itself, with the same functions), the wall time of the
-longer branch instead of the sum. The worker is started before torch is imported; this module imports neither torch nor Open3D
-(the refinements import it where they run), so the stage process does not pay Open3D's
-import either when the worker does the geometry.
+the same inputs (the stage's own, sent to it), the wall time of the longer branch instead of
+the sum. The worker is started first of all: it imports Open3D (~0.5 s, the closest points of
+both refinements) while the stage reads the inputs (``prepare``), and the stage imports torch
+after sending them. This module imports neither torch nor Open3D, so the stage process pays
+neither import for the geometry.
 
-Protocol (one pipe): worker -> ("qualities", depth qualities) as soon as it has them (the stage
-takes them instead of computing them again), then ("geometry", start, result, notes, seconds); stage -> ("poses",
-poses, identity) with the values the stage holds after setting the refinement's result
-(float32 parameters), or ("stop",); worker -> ("vertex", result, seconds). A failure in the
-worker is ("error", ...), raised again in the stage as the same kind of error.
+Protocol (one pipe): stage -> ("inputs", inputs less the basis, depth qualities); worker ->
+("geometry", start, result, notes, seconds); stage -> ("poses", poses, identity) with the
+values the stage holds after setting the refinement's result (float32 parameters), or
+("stop",); worker -> ("vertex", result, seconds). A failure in the worker is ("error", ...),
+raised again in the stage as the same kind of error.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -69,6 +71,20 @@ def read_inputs(views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -
     K = model.identity.shape[0] if s.shape_components is None else min(s.shape_components, model.identity.shape[0])
     return Inputs(vdoc, idoc, views, notes + single_notes + multi_notes, s, model, K,
                   _fit_vector(idoc["shape"]["identity"], K))
+
+
+def prepare(views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -> tuple[Inputs, list[Q.DepthQuality]]:
+    """``read_inputs`` and the views' ``depth_qualities``: what both processes work from."""
+    with _blas_threads(s):
+        inputs = read_inputs(views_dir, init_dir, model_dir, s)
+        return inputs, depth_qualities(inputs.views)
+
+
+def _blas_threads(s: Settings):
+    if s.threads == 1:              # as the stage: numpy's BLAS on one thread
+        from ..parallel import one_blas_thread
+        return one_blas_thread()
+    return contextlib.nullcontext()
 
 
 def depth_qualities(views: list[C.ViewCrop]) -> list[Q.DepthQuality]:
@@ -190,14 +206,21 @@ def _context():
     return multiprocessing.get_context("fork" if "fork" in methods and sys.platform.startswith("linux") else "spawn")
 
 
-def _work(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -> None:
+def _work(conn, stage_end, model_dir: Path, s: Settings) -> None:
+    stage_end.close()          # this process's copy of the stage's end: EOF when the stage closes it
     try:
-        if s.threads == 1:          # as the stage: numpy's BLAS on one thread
-            from ..parallel import one_blas_thread
-            with one_blas_thread():
-                _geometry(conn, views_dir, init_dir, model_dir, s)
-        else:
-            _geometry(conn, views_dir, init_dir, model_dir, s)
+        t0 = time.perf_counter()
+        from . import depth_refine, vertex_refine  # noqa: F401 - Open3D's import, while the stage reads
+        t1 = time.perf_counter()
+        msg = conn.recv()
+        if msg[0] != "inputs":
+            return
+        inputs = Inputs(**msg[1], model=package.load(model_dir))
+        waited = {"worker_imports_s": t1 - t0, "worker_inputs_wait_s": time.perf_counter() - t1}
+        with _blas_threads(s):
+            _geometry(conn, inputs, msg[2], msg[3], waited)
+    except EOFError:               # the stage closed the pipe first (its inputs failed): nothing to do
+        pass
     except InputError as e:
         conn.send(("error", "input", (None if e.path is None else str(e.path), e.problem)))
     except BaseException:      # noqa: BLE001 - everything goes back to the stage, which raises it
@@ -206,21 +229,17 @@ def _work(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -
         conn.close()
 
 
-def _geometry(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -> None:
-    t0 = time.perf_counter()
-    inputs = read_inputs(views_dir, init_dir, model_dir, s)
-    dq = depth_qualities(inputs.views)
-    conn.send(("qualities", dq))
+def _geometry(conn, inputs: Inputs, dq: list[Q.DepthQuality], views_dir: Path, waited: dict[str, float]) -> None:
     notes: list[str] = []
     refine = make_refine(inputs.model, views_dir, inputs.vdoc, inputs.views, inputs.settings, dq, notes)
     if not geometry_first(inputs.settings, inputs.views, refine, []):
-        conn.send(("geometry", None, None, notes, {}))
+        conn.send(("geometry", None, None, notes, waited))
         return
     t1 = time.perf_counter()
     start = geometry_start(inputs)
     result = refine(*start, views_move=True)
     t2 = time.perf_counter()
-    conn.send(("geometry", start, result, notes, {"worker_inputs_s": t1 - t0, "worker_refine_s": t2 - t1}))
+    conn.send(("geometry", start, result, notes, {**waited, "worker_refine_s": t2 - t1}))
     if result[2] is None:
         return
     msg = conn.recv()
@@ -234,15 +253,23 @@ def _geometry(conn, views_dir: Path, init_dir: Path, model_dir: Path, s: Setting
 class GeometryWorker:
     """The geometry of one optimize run in a second process (module docstring)."""
 
-    def __init__(self, views_dir: Path, init_dir: Path, model_dir: Path, s: Settings):
+    def __init__(self, model_dir: Path, s: Settings):
         ctx = _context()
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_work, args=(child, Path(views_dir), Path(init_dir), Path(model_dir), s),
+        self._proc = ctx.Process(target=_work, args=(child, self._conn, Path(model_dir), s),
                                  daemon=True, name="hifihead-optimize-geometry")
         self._proc.start()
         child.close()
-        self._waiting_for_poses = self._vertex_pending = False
+        self._started = self._waiting_for_poses = self._vertex_pending = False
         self.timings: dict[str, float] = {}       # the worker's own seconds per phase
+
+    def start(self, views_dir: Path, inputs: Inputs, dq: list[Q.DepthQuality]) -> None:
+        """The inputs (``prepare``'s, of the views in ``views_dir``): the geometry starts. Once."""
+        if self._started:
+            return
+        fields = {f.name: getattr(inputs, f.name) for f in dataclasses.fields(inputs) if f.name != "model"}
+        self._conn.send(("inputs", fields, dq, Path(views_dir)))   # the basis the worker loads itself
+        self._started = True
 
     def _recv(self, kind: str):
         try:
@@ -259,11 +286,6 @@ class GeometryWorker:
         if msg[0] != kind:
             raise RuntimeError(f"optimize's geometry process sent {msg[0]!r}, expected {kind!r}")
         return msg
-
-    def depth_qualities(self) -> list[Q.DepthQuality]:
-        """The views' depth qualities (``depth_qualities``), as the worker computed them from the
-        same inputs: first of its messages, so call it before ``geometry``."""
-        return self._recv("qualities")[1]
 
     def geometry(self, start: tuple[np.ndarray, np.ndarray, np.ndarray], notes: list[str]):
         """The refinement's result from ``start`` (identity, poses, expressions), as ``make_refine``'s

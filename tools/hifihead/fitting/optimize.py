@@ -766,23 +766,31 @@ def optimise_geometry_first(pb: Problem, p: Params, s: Settings, alb_mean, alb_b
 # --- the stage ---------------------------------------------------------------------------------
 
 def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None,
-        s: Settings, progress=None, worker: GW.GeometryWorker | None = None) -> dict:
+        s: Settings, progress=None, worker: GW.GeometryWorker | None = None,
+        prepared: tuple[GW.Inputs, list[Q.DepthQuality]] | None = None) -> dict:
     """Run the optimisation and write OUT atomically (layout: ``stages/optimize.py``).
-    ``worker``: a ``geometry_worker.GeometryWorker`` started on the same arguments (the stage
-    starts it before importing torch); closed here."""
+    ``worker``: a ``geometry_worker.GeometryWorker`` on the same model and settings (the stage
+    starts it before importing torch), given the inputs here unless given already; closed
+    here. ``prepared``: ``geometry_worker.prepare``'s result for these arguments (read here
+    when None)."""
     try:
+        if prepared is None:
+            prepared = GW.prepare(Path(views_dir), Path(init_dir), Path(model_dir), s)
+        if worker is not None:
+            worker.start(Path(views_dir), *prepared)
         if s.threads == 1:          # numpy's BLAS too (the depth refinement's products)
             from .init_pipeline import _one_blas_thread
             with _one_blas_thread():
-                return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress, worker)
-        return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, progress, worker)
+                return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, prepared, progress, worker)
+        return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, prepared, progress, worker)
     finally:
         if worker is not None:
             worker.close()
 
 
 def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None,
-         s: Settings, progress=None, worker: GW.GeometryWorker | None = None) -> dict:
+         s: Settings, prepared: tuple[GW.Inputs, list[Q.DepthQuality]], progress=None,
+         worker: GW.GeometryWorker | None = None) -> dict:
     from . import optimize_outputs as O
 
     t0 = time.perf_counter()
@@ -792,7 +800,7 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
         device = torch_device(s.device)
     except ValueError as e:
         raise InputError(Path("settings: device"), str(e)) from None
-    inputs = GW.read_inputs(Path(views_dir), Path(init_dir), Path(model_dir), s)
+    inputs, dq = prepared
     vdoc, idoc, views, notes, s, model = (inputs.vdoc, inputs.idoc, inputs.views, inputs.notes, inputs.settings,
                                           inputs.model)
     K, identity0 = inputs.n_components, inputs.identity0
@@ -816,7 +824,6 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             alb_mean = torch.tensor(tex, **f32)
         else:
             notes.append("no albedo model and no fit-init texture: grey albedo")
-    dq = GW.depth_qualities(views) if worker is None else worker.depth_qualities()
     try:
         pb = setup(views, model, s, device, K, dq)
     except ValueError as e:

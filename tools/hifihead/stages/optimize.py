@@ -126,12 +126,21 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
                               if history[k] and history[k][-1] == history[k][-1])
             print(f"iteration {it}: {parts}", file=sys.stderr, flush=True)
 
-    # the geometry's second process starts before torch's import (~2 s), which it runs beside
-    worker = geometry_worker.GeometryWorker(views, init, model_dir, settings) \
-        if geometry_worker.worth_starting(settings) else None
+    # the geometry's second process starts first (it imports Open3D while this one reads the
+    # inputs), and this one imports torch (~2 s) only once it has sent them
+    worker = geometry_worker.GeometryWorker(model_dir, settings) if geometry_worker.worth_starting(settings) else None
+    try:
+        prepared = geometry_worker.prepare(views, init, model_dir, settings)
+        if worker is not None:
+            worker.start(views, *prepared)
+    except BaseException:
+        if worker is not None:
+            worker.close()
+        raise
     from ..fitting import optimize as opt
 
-    doc = opt.run(views, init, out, model_dir, albedo_dir, settings, progress=progress, worker=worker)
+    doc = opt.run(views, init, out, model_dir, albedo_dir, settings, progress=progress, worker=worker,
+                  prepared=prepared)
     fl = doc["final_losses"]
     cos = doc["identity_cosine"]
     cos_s = "n/a" if cos["final"] is None else f"{cos['init']:.3f} -> {cos['final']:.3f}"
