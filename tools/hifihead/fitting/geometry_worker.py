@@ -11,7 +11,7 @@ both refinements) while the stage reads the inputs (``prepare``), and the stage 
 after sending them. This module imports neither torch nor Open3D, so the stage process pays
 neither import for the geometry.
 
-Protocol (one pipe): stage -> ("inputs", inputs less the basis, depth qualities); worker ->
+Protocol (one pipe): stage -> ("inputs", inputs less the basis, depth qualities, views folder); worker ->
 ("geometry", start, result, notes, seconds); stage -> ("poses", poses, identity) with the
 values the stage holds after setting the refinement's result (float32 parameters), or
 ("stop",); worker -> ("vertex", result, seconds). A failure in the worker is ("error", ...),
