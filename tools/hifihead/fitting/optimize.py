@@ -864,7 +864,9 @@ def _run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir
             notes.append("geometry first: no depth refinement, the joint Adam schedule instead")
             refine_fn = None
         elif worker is not None:
+            tw = time.perf_counter()
             vertex_done = worker.vertex_refinement()
+            res.timings["vertex_wait_s"] = time.perf_counter() - tw     # the stage idle, the worker not done
     if res is None:
         res = optimise(pb, params, s, alb_mean, alb_basis, ident, progress=progress, refine=refine_fn)
     tv = time.perf_counter()
