@@ -118,7 +118,7 @@ def main(argv=None) -> int:
         cfg = simulator.SimConfig(protocol=trajectory.Protocol(n_frames=len(poses), blinks=0, mouth_openings=0,
                                                                roll_jitter_deg=0.0, distance_sway_m=0.0),
                                   color=replace(ColorSensor(), blur_fraction=0.0), seed=200 + h)
-        plan = simulator._plan(head, cfg)
+        plan = simulator.plan_capture(head, cfg)
         plan.angles["yaw"] = np.array([p[0] for p in poses], float)
         plan.angles["pitch"] = np.array([p[1] for p in poses], float)
         plan.angles["roll"] = np.zeros(len(poses))

@@ -128,10 +128,10 @@ def _cfg(n_frames: int = 3) -> simulator.SimConfig:
 def test_sim_hair_changes_only_hair_pixels(model):
     h = _sim_head(model, "short")
     cfg = _cfg()
-    with_hair = simulator.render_frame(h, cfg, simulator._plan(h, cfg), 0)
+    with_hair = simulator.render_frame(h, cfg, simulator.plan_capture(h, cfg), 0)
     hair = h.hair
     h.hair = None
-    bare = simulator.render_frame(h, cfg, simulator._plan(h, cfg), 0)
+    bare = simulator.render_frame(h, cfg, simulator.plan_capture(h, cfg), 0)
     assert "hair_mask" not in bare
     mask = with_hair["hair_mask"]
     assert 500 < mask.sum() < 0.5 * mask.size
@@ -155,7 +155,7 @@ def _write_views(tmp, model, h: scene.SimHead, frames=(0, 1)):
     """A views folder and an optimize.json of simulated frames with their true poses and light
     (what select-frames and optimize would give at best); the rig's head is the true head."""
     cfg = _cfg(n_frames=8)
-    plan = simulator._plan(h, cfg)
+    plan = simulator.plan_capture(h, cfg)
     sh = _sh_in_optimize_basis(plan.light["sh"])
     views, used, masks = [], [], {}
     K = K_SMALL.to_json()

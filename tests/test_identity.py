@@ -59,7 +59,7 @@ def _render(head, model_to_cam: np.ndarray, light, K):
     (5, 2) from the projected 68 landmarks."""
     from hifihead.color import srgb_encode
     from hifihead.render.raycast import interpolate, raycast
-    from hifihead.synth.simulator import _head_albedo
+    from hifihead.synth.simulator import head_albedo
 
     R, t = model_to_cam[:3, :3], model_to_cam[:3, 3]
     v = head.vertices @ R.T + t
@@ -73,7 +73,7 @@ def _render(head, model_to_cam: np.ndarray, light, K):
     nn /= np.linalg.norm(nn, axis=1, keepdims=True) + 1e-12
     light = np.asarray(light, np.float64) / np.linalg.norm(light)
     img = np.full((K.height * K.width, 3), 0.3, np.float32)
-    img[pix] = _head_albedo(head, tri, bary) * (0.35 + 0.75 * np.clip(nn @ light, 0, None))[:, None]
+    img[pix] = head_albedo(head, tri, bary) * (0.35 + 0.75 * np.clip(nn @ light, 0, None))[:, None]
     img = srgb_encode(np.clip(img, 0, 1)).reshape(K.height, K.width, 3).astype(np.float32)
     p = head.landmarks68 @ R.T + t
     uv = np.stack([K.fx * p[:, 0] / p[:, 2] + K.cx, K.fy * p[:, 1] / p[:, 2] + K.cy], axis=1)

@@ -69,7 +69,7 @@ def test_known_point_lands_on_expected_pixel(head, tmp_path, landscape):
 
 def test_protocol_and_flags(head):
     cfg = simulator.SimConfig(protocol=trajectory.Protocol(n_frames=240, blinks=2, mouth_openings=1), seed=2)
-    plan = simulator._plan(head, cfg)
+    plan = simulator.plan_capture(head, cfg)
     yaw, pitch = plan.angles["yaw"], plan.angles["pitch"]
     assert plan.angles["timestamp"][-1] < 10  # under 10 s
     assert yaw.max() > 30 and yaw.min() < -30 and pitch.max() > 18  # left, right, chin up
@@ -84,7 +84,7 @@ def test_protocol_and_flags(head):
 
 def test_realism_knobs_change_the_frames(head):
     cfg = simulator.SimConfig(protocol=trajectory.Protocol(n_frames=8, blinks=0, mouth_openings=0), seed=4)
-    plan = simulator._plan(head, cfg)
+    plan = simulator.plan_capture(head, cfg)
     f = simulator.render_frame(head, cfg, plan, 0)
     exact = simulator.render_frame(head, _exact_depth(cfg), plan, 0)
     d, e = f["depth"], exact["depth"]
@@ -96,7 +96,7 @@ def test_realism_knobs_change_the_frames(head):
     # colour: not saturated, head brighter than nothing
     assert 20 < f["color"].mean() < 230
     # deterministic per (seed, frame)
-    again = simulator.render_frame(head, cfg, simulator._plan(head, cfg), 0)
+    again = simulator.render_frame(head, cfg, simulator.plan_capture(head, cfg), 0)
     assert np.array_equal(again["color"], f["color"]) and np.array_equal(again["depth"], f["depth"])
 
 
@@ -129,7 +129,7 @@ def test_external_head_units_and_render():
     # so check the head's width at the eyes instead: 12-18 cm
     assert 0.12 < np.ptp(head.vertices[:20481, 0]) < 0.35
     cfg = _exact_depth(simulator.SimConfig(protocol=trajectory.Protocol(n_frames=2, blinks=0, mouth_openings=0)))
-    f = simulator.render_frame(head, cfg, simulator._plan(head, cfg), 0)
+    f = simulator.render_frame(head, cfg, simulator.plan_capture(head, cfg), 0)
     centre = f["depth"][300:340, 220:260]
     assert 0.38 < np.median(centre[centre > 0]) < 0.50
     assert f["color"][300:340, 220:260].mean() > 60  # textured skin, not background or black

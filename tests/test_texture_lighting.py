@@ -23,7 +23,7 @@ def head(ict_model):
 def test_light_seed_changes_the_lighting_only(head):
     cfg = simulator.SimConfig(protocol=trajectory.Protocol(n_frames=6, blinks=0, mouth_openings=0), seed=5)
     relit = dataclasses.replace(cfg, light_seed=11)
-    a, b = simulator._plan(head, cfg), simulator._plan(head, relit)
+    a, b = simulator.plan_capture(head, cfg), simulator.plan_capture(head, relit)
     assert all(np.array_equal(a.angles[k], b.angles[k]) for k in a.angles)
     assert np.array_equal(a.wb, b.wb) and a.exposure == b.exposure
     assert not np.allclose(a.light["sh"], b.light["sh"])
@@ -32,6 +32,6 @@ def test_light_seed_changes_the_lighting_only(head):
     face = fa["depth"] > 0
     assert np.abs(fa["color"].astype(float) - fb["color"].astype(float))[face].mean() > 2.0
     # the default (no light seed) is the capture as before, and a light seed is deterministic
-    again = simulator._plan(head, dataclasses.replace(cfg, light_seed=11))
+    again = simulator.plan_capture(head, dataclasses.replace(cfg, light_seed=11))
     assert np.array_equal(again.light["sh"], b.light["sh"])
-    assert np.array_equal(simulator._plan(head, cfg).light["sh"], a.light["sh"])
+    assert np.array_equal(simulator.plan_capture(head, cfg).light["sh"], a.light["sh"])

@@ -62,7 +62,7 @@ def still_render(head: SimHead, model_to_camera: np.ndarray, K: Intrinsics, ligh
     rays = pixel_rays(K).reshape(-1, 3)[pix]
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
     radiance = np.full((K.height * K.width, 3), background, np.float32)
-    radiance[pix] = simulator._shade(simulator._head_albedo(head, tri, bary), normals, rays.astype(np.float32),
+    radiance[pix] = simulator.shade(simulator.head_albedo(head, tri, bary), normals, rays.astype(np.float32),
                                      light, simulator.SimConfig())
     img = srgb_encode(np.clip(radiance, 0, 1)).reshape(K.height, K.width, 3)
     return np.round(img * 255).astype(np.uint8)
@@ -84,7 +84,7 @@ def capture_photo(head: SimHead, seed: int, frames: range = range(0, 20)) -> tup
     JPEG-coded like its frames. Returns ((H, W, 3) uint8 sRGB upright, frame index, its
     (4, 4) model -> camera pose)."""
     cfg = simulator.SimConfig(seed=seed)
-    plan = simulator._plan(head, cfg)
+    plan = simulator.plan_capture(head, cfg)
     i = np.array(list(frames))
     calm = ~plan.blurred[i]
     for weights in plan.events.values():

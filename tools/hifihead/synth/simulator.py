@@ -107,7 +107,7 @@ def _sample_texture(tex: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return out.reshape(-1, 3)[:m]
 
 
-def _head_albedo(head: SimHead, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
+def head_albedo(head: SimHead, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
     """Linear albedo (M, 3) at M head hits: a texture lookup or interpolated vertex colours."""
     out = interpolate(tri, bary, head.vertex_colors[head.triangles])
     tex_id = head.triangle_texture[tri]
@@ -118,7 +118,7 @@ def _head_albedo(head: SimHead, tri: np.ndarray, bary: np.ndarray) -> np.ndarray
     return out
 
 
-def _shade(albedo: np.ndarray, normals: np.ndarray, view: np.ndarray, light: dict, cfg: SimConfig) -> np.ndarray:
+def shade(albedo: np.ndarray, normals: np.ndarray, view: np.ndarray, light: dict, cfg: SimConfig) -> np.ndarray:
     """Linear radiance (M, 3) at M pixels: albedo * SH irradiance + a Blinn-Phong highlight.
 
     normals, view: (M, 3) unit vectors in camera coordinates (view: from the camera)."""
@@ -130,7 +130,7 @@ def _shade(albedo: np.ndarray, normals: np.ndarray, view: np.ndarray, light: dic
 
 
 @dataclass
-class _Plan:
+class CapturePlan:
     """Everything decided once per capture; frames are then independent of each other."""
 
     angles: dict[str, np.ndarray]
@@ -150,7 +150,9 @@ class _Plan:
     camera_rays: Any = None        # the same rays for the ray caster (an Open3D tensor)
 
 
-def _plan(head: SimHead, cfg: SimConfig) -> _Plan:
+def plan_capture(head: SimHead, cfg: SimConfig) -> CapturePlan:
+    """What ``cfg`` (its seed, protocol, lighting) decides for the capture of ``head``; each
+    frame is then ``render_frame(head, cfg, plan, i)``."""
     rng = np.random.default_rng([cfg.seed, 0])
     K, proto = cfg.intrinsics, cfg.protocol
     angles = trajectory.head_angles(proto, rng)
@@ -168,7 +170,7 @@ def _plan(head: SimHead, cfg: SimConfig) -> _Plan:
     torso_v, torso_t = _torso(proto.distance_m, 0.0) if cfg.torso else (np.zeros((0, 3)), np.zeros((0, 3)))
     rays = pixel_rays(K).reshape(-1, 3)
     rays /= np.linalg.norm(rays, axis=-1, keepdims=True)
-    return _Plan(angles=angles, events=events, light=light, wb=wb, exposure=exposure, blurred=blurred,
+    return CapturePlan(angles=angles, events=events, light=light, wb=wb, exposure=exposure, blurred=blurred,
                  background=background, face_point=face_point,
                  pivot=face_point - np.array([0.0, 0.03, 0.09]),  # the neck: below and behind the face
                  torso_v=torso_v, torso_t=torso_t.astype(np.int64),
@@ -176,7 +178,7 @@ def _plan(head: SimHead, cfg: SimConfig) -> _Plan:
                  rest_normals=vertex_normals(head.vertices, head.triangles), camera_rays=camera_rays(K))
 
 
-def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str, Any]:
+def render_frame(head: SimHead, cfg: SimConfig, plan: CapturePlan, i: int) -> dict[str, Any]:
     """Frame ``i`` (upright): ``color`` (H, W, 3) uint8 sRGB, ``depth`` (H, W) float32 m
     (0 = none), and its ground truth (pose, angles, flags, expression weights).
     Deterministic for (cfg.seed, i), whatever order frames are rendered in."""
@@ -227,14 +229,14 @@ def render_frame(head: SimHead, cfg: SimConfig, plan: _Plan, i: int) -> dict[str
         normals[on_hair] = interpolate(np.arange(len(hair_tri)), bary[on_hair], n_hair_cam[hair_tri])
     normals /= np.maximum(np.linalg.norm(normals, axis=-1, keepdims=True), 1e-9)
     albedo = np.empty((len(pix), 3), np.float32)
-    albedo[on_head] = _head_albedo(head, tri[on_head], bary[on_head])
+    albedo[on_head] = head_albedo(head, tri[on_head], bary[on_head])
     if beard is not None:
         albedo[on_head] = _beard_albedo(albedo[on_head], interpolate(tri[on_head], bary[on_head], beard[head.triangles][..., None])[:, 0])
     albedo[on_torso] = plan.torso_color
     if on_hair.any():
         albedo[on_hair] = interpolate(np.arange(len(hair_tri)), bary[on_hair], hair.colors[hair_tri])
     radiance = plan.background.copy()
-    radiance[pix] = _shade(albedo, normals, plan.rays[pix], plan.light, cfg)
+    radiance[pix] = shade(albedo, normals, plan.rays[pix], plan.light, cfg)
 
     blur = (rng.uniform(*cfg.color.blur_length_px), rng.uniform(0, 180)) if plan.blurred[i] else None
     exposure = plan.exposure * (1 + rng.uniform(-cfg.color.exposure_jitter, cfg.color.exposure_jitter))
@@ -276,7 +278,7 @@ def _beard_albedo(albedo: np.ndarray, coverage: np.ndarray) -> np.ndarray:
     return albedo * (1 - c) + hair * c
 
 
-def _eyes_covered(head: SimHead, T: np.ndarray, K: Intrinsics, seen: np.ndarray, plan: _Plan,
+def _eyes_covered(head: SimHead, T: np.ndarray, K: Intrinsics, seen: np.ndarray, plan: CapturePlan,
                   visible_max: float = 0.25) -> bool:
     """Whether the lids hide the eyes: at most ``visible_max`` of the eyeball pixels that the
     same pose shows with open eyes are visible. ICT's blink shape is identity-independent,
@@ -295,7 +297,7 @@ def _eyes_covered(head: SimHead, T: np.ndarray, K: Intrinsics, seen: np.ndarray,
 _WORKER: tuple | None = None
 
 
-def _worker_init(head: SimHead, cfg: SimConfig, plan: _Plan) -> None:
+def _worker_init(head: SimHead, cfg: SimConfig, plan: CapturePlan) -> None:
     global _WORKER
     _WORKER = (head, cfg, plan)
 
@@ -306,7 +308,7 @@ def _worker_frame(i: int) -> dict[str, Any]:
 
 def simulate(head: SimHead, cfg: SimConfig, workers: int = 1) -> Iterator[dict[str, Any]]:
     """Render the capture frame by frame, in order, on ``workers`` processes."""
-    plan = _plan(head, cfg)
+    plan = plan_capture(head, cfg)
     n = cfg.protocol.n_frames
     if workers <= 1:
         for i in range(n):
