@@ -10,7 +10,7 @@ import torch
 
 from hifihead import artefacts
 from hifihead.cli import cli
-from hifihead.devices import resolve, torch_device
+from hifihead.devices import precheck, resolve, torch_device
 
 cuda = pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA GPU (torch sees none)")
 
@@ -29,6 +29,9 @@ def test_resolve_needs_no_torch_where_no_gpu_can_be(monkeypatch):
     assert resolve("auto") == "cpu"
     with pytest.raises(ValueError, match="auto, cpu or cuda"):
         resolve("gpu")
+    precheck("auto"), precheck("cpu")
+    with pytest.raises(ValueError, match="no CUDA device"):
+        precheck("cuda")
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without a GPU")
@@ -45,10 +48,11 @@ def test_cuda_without_a_gpu_is_one_error_line(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without a GPU")
-def test_optimize_cuda_without_a_gpu_is_one_error_line(tmp_path):
+def test_optimize_cuda_without_a_gpu_is_one_error_line(tmp_path, monkeypatch):
+    # no CUDA device visible: the device is refused before any input is read (these do not exist)
     from click.testing import CliRunner
 
+    monkeypatch.setenv("CUDA_VISIBLE_DEVICES", "-1")
     r = CliRunner().invoke(cli, ["optimize", str(tmp_path / "views"), str(tmp_path / "init"), "--out",
                                  str(tmp_path / "out"), "--device", "cuda"])
     assert r.exit_code == 2 and "torch sees no CUDA device" in r.output, r.output

@@ -22,6 +22,16 @@ def cuda_possible() -> bool:
     return sys.platform == "win32" or any(os.path.exists(p) for p in DRIVER_PATHS)
 
 
+def precheck(name: str) -> None:
+    """ValueError now, without torch, for a device that cannot work: not auto, cpu or cuda,
+    or cuda where no CUDA device can be there (``cuda_possible``). Torch's own check comes
+    when the stage has imported it."""
+    if name not in DEVICES:
+        raise ValueError(f"device: expected auto, cpu or cuda, got {name!r}")
+    if name == "cuda" and not cuda_possible():
+        raise ValueError("device cuda requested but torch sees no CUDA device (no NVIDIA driver visible)")
+
+
 def resolve(name: str) -> str:
     """auto | cpu | cuda -> "cpu" or "cuda"; ValueError for cuda when torch sees no CUDA
     device. Imports torch only where a CUDA device may be there."""

@@ -93,6 +93,7 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
     """
     import yaml
 
+    from .. import devices
     from ..errors import InputError
     from ..fitting import geometry_worker
     from ..fitting import settings as S
@@ -126,6 +127,10 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
                               if history[k] and history[k][-1] == history[k][-1])
             print(f"iteration {it}: {parts}", file=sys.stderr, flush=True)
 
+    try:
+        devices.precheck(settings.device)      # before any input is read, as torch's check would be
+    except ValueError as e:
+        raise InputError(Path("settings: device"), str(e)) from None
     # the geometry's second process starts first (it imports Open3D while this one reads the
     # inputs), and this one imports torch (~2 s) only once it has sent them
     worker = geometry_worker.GeometryWorker(model_dir, settings) if geometry_worker.worth_starting(settings) else None
