@@ -138,11 +138,11 @@ def optimize(views: Path, init: Path, out: Path, model_dir: Path, albedo_dir: Pa
         prepared = geometry_worker.prepare(views, init, model_dir, settings)
         if worker is not None:
             worker.start(views, *prepared)
+        from ..fitting import optimize as opt
     except BaseException:
         if worker is not None:
             worker.close()
         raise
-    from ..fitting import optimize as opt
 
     doc = opt.run(views, init, out, model_dir, albedo_dir, settings, progress=progress, worker=worker,
                   prepared=prepared)
