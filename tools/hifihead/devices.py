@@ -35,8 +35,7 @@ def precheck(name: str) -> None:
 def resolve(name: str) -> str:
     """auto | cpu | cuda -> "cpu" or "cuda"; ValueError for cuda when torch sees no CUDA
     device. Imports torch only where a CUDA device may be there."""
-    if name not in DEVICES:
-        raise ValueError(f"device: expected auto, cpu or cuda, got {name!r}")
+    precheck(name)
     if name == "cpu" or (name == "auto" and not cuda_possible()):
         return "cpu"
     return torch_device(name).type
