@@ -75,13 +75,15 @@ def read_inputs(views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -
 
 def prepare(views_dir: Path, init_dir: Path, model_dir: Path, s: Settings) -> tuple[Inputs, list[Q.DepthQuality]]:
     """``read_inputs`` and the views' ``depth_qualities``: what both processes work from."""
-    with _blas_threads(s):
+    with blas_context(s):
         inputs = read_inputs(views_dir, init_dir, model_dir, s)
         return inputs, depth_qualities(inputs.views)
 
 
-def _blas_threads(s: Settings):
-    if s.threads == 1:              # as the stage: numpy's BLAS on one thread
+def blas_context(s: Settings):
+    """Context: numpy's BLAS on one thread when ``s.threads`` is 1 (the depth refinement's
+    products), else unchanged; both processes of a run compute in it."""
+    if s.threads == 1:
         from ..parallel import one_blas_thread
         return one_blas_thread()
     return contextlib.nullcontext()
@@ -217,7 +219,7 @@ def _work(conn, stage_end, model_dir: Path, s: Settings) -> None:
             return
         inputs = Inputs(**msg[1], model=package.load(model_dir))
         waited = {"worker_imports_s": t1 - t0, "worker_inputs_wait_s": time.perf_counter() - t1}
-        with _blas_threads(s):
+        with blas_context(s):
             _geometry(conn, inputs, msg[2], msg[3], waited)
     except EOFError:               # the stage closed the pipe first (its inputs failed): nothing to do
         pass

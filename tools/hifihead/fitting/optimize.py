@@ -778,11 +778,8 @@ def run(views_dir: Path, init_dir: Path, out: Path, model_dir: Path, albedo_dir:
             prepared = GW.prepare(Path(views_dir), Path(init_dir), Path(model_dir), s)
         if worker is not None:
             worker.start(Path(views_dir), *prepared)
-        if s.threads == 1:          # numpy's BLAS too (the depth refinement's products)
-            from .init_pipeline import _one_blas_thread
-            with _one_blas_thread():
-                return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, prepared, progress, worker)
-        return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, prepared, progress, worker)
+        with GW.blas_context(s):
+            return _run(views_dir, init_dir, out, model_dir, albedo_dir, s, prepared, progress, worker)
     finally:
         if worker is not None:
             worker.close()

@@ -55,9 +55,9 @@ def single_threaded():
     """One BLAS thread: every array here is small or tall and skinny, and on a loaded 2-core
     machine worker threads only spin (measured: the de-lit unwrap 22.9 s wall / 3.0 s CPU with
     the default threads, 8.6 s / 1.0 s with one). The stage imports no torch."""
-    from ..fitting.init_pipeline import _one_blas_thread
+    from ..parallel import one_blas_thread
 
-    with _one_blas_thread():
+    with one_blas_thread():
         yield
 
 

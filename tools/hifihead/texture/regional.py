@@ -107,9 +107,9 @@ def fit_coefficients(bases, albedo_lo: np.ndarray, weight: np.ndarray, w_tv: flo
     w = np.asarray(weight, np.float32).ravel()
     if a.shape[0] != bases.lo * bases.lo or w.shape[0] != a.shape[0]:
         raise ValueError(f"albedo {np.shape(albedo_lo)} / weight {np.shape(weight)} do not match the bases' {bases.lo}")
-    from ..fitting.init_pipeline import _one_blas_thread
+    from ..parallel import one_blas_thread
 
-    with _one_blas_thread():            # tall-skinny GEMMs: OpenBLAS threads only spin (measured 15x slower)
+    with one_blas_thread():            # tall-skinny GEMMs: OpenBLAS threads only spin (measured 15x slower)
         return _fit(bases, a, w, w_tv, ridge, region_ridge or {})
 
 
