@@ -165,9 +165,9 @@ def _landmark_model_points(model: package.MorphableModel, s: Settings):
 
 
 def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, device: torch.device,
-          n_components: int, dq: list[Q.DepthQuality] | None = None) -> Problem:
+          n_components: int, dq: list[Q.DepthQuality]) -> Problem:
     """The renderer's and the losses' constants of the views; ``dq``: their depth qualities
-    (``geometry_worker.depth_qualities``; computed when None)."""
+    (``geometry_worker.prepare``'s)."""
     ft = model.face_triangles()
     tris_full = np.asarray(model.triangles)[ft]
     lm_idx, lm_bary, lm_w0, lm_src = _landmark_model_points(model, s)
@@ -213,8 +213,6 @@ def setup(views: list[C.ViewCrop], model: package.MorphableModel, s: Settings, d
     R0, t0 = poses[:, :3, :3], poses[:, :3, 3]
     centre_model = model.mean[face_v].mean(0)
     no_hair = [np.ones((S, S), bool) if v.hair_zone is None else ~v.hair_zone for v in views]
-    if dq is None:
-        dq = GW.depth_qualities(views)
     scale = [np.full((S, S), Q.depth_weight(q, s.depth_noise_reference_mm)) for q in dq]
     return Problem(
         views=views, size=S, sub=sub, mean=mean, basis=basis, expr=expr,
