@@ -137,4 +137,33 @@ def cli() -> None:
 
 
 def main() -> None:
-    cli(prog_name="hifihead")
+    """The console script: the command, then an exit without the interpreter's teardown when
+    it succeeded (see _exit_at_once)."""
+    try:
+        cli(prog_name="hifihead")
+    except SystemExit as e:
+        if e.code in (None, 0):
+            _exit_at_once()
+        raise
+
+
+def _exit_at_once() -> None:
+    """End a successful command at once: its outputs are written and closed, and what is left
+    is the interpreter freeing every module and array one by one, which nothing reads (0.5-0.7 s
+    after optimize's torch and 900 MB, on a Snakemake job's critical path; the kernel frees the
+    memory in one go). Falls back to the normal exit (returns) while anything the teardown
+    would wait for is alive (a thread that is not a daemon, a child process) and under a
+    profiler or tracer (``python -m cProfile``, coverage), which write their results at exit."""
+    import threading
+    mp = sys.modules.get("multiprocessing")
+    if threading.active_count() > sum(t.daemon for t in threading.enumerate()) + 1 \
+            or (mp is not None and mp.active_children()) \
+            or sys.getprofile() is not None or sys.gettrace() is not None:
+        return
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            if stream is not None:
+                stream.flush()
+    except (OSError, ValueError):       # a closed or broken pipe: the normal exit reports it
+        return
+    os._exit(0)
