@@ -58,7 +58,7 @@ from benchlib import measure_command  # noqa: E402
 # the per-capture rules in a DAG order (everything downstream of the models)
 RULES = ["ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps",
          "complete_head", "rig", "hair", "head_textures", "export"]
-HEAVY = ["torch", "open3d", "mediapipe", "cv2", "OpenImageIO", "scipy", "numba"]
+HEAVY = ["torch", "open3d", "mediapipe", "cv2", "OpenImageIO", "scipy", "numba", "jsonschema"]
 
 
 @dataclass

@@ -16,7 +16,7 @@ import pytest
 from conftest import REPO
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
-HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash")
+HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash", "jsonschema")
 STAGES = ("ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps", "complete_head",
           "rig", "hair", "head_textures", "export")
 
@@ -65,6 +65,9 @@ def test_rig_stage_runs_without_open3d(request, tmp_path):
             f"assert doc['metrics']['self_intersections']['neutral']")
     loaded = _loaded_after(code)
     assert "open3d" not in loaded and (out / "rig.json").is_file(), loaded
+    # its documents (head.json read, rig.json written) pass the compiled schema checks:
+    # jsonschema (~0.1 s) is imported only to word a violation
+    assert "jsonschema" not in loaded, loaded
 
 
 def test_hair_shading_needs_no_torch():
@@ -113,4 +116,16 @@ def test_the_snakefiles_helpers_import_no_numpy():
     # rules/common.smk asks ict_source while Snakemake parses the workflow (every run, dry or not)
     probe = ("import sys\nfrom hifihead.model.ict_source import locate_source\n"
              "assert 'numpy' not in sys.modules and 'scipy' not in sys.modules, sorted(sys.modules)")
+    assert _loaded_after(probe) == []
+
+
+def test_a_valid_document_needs_no_jsonschema():
+    # the compiled check passes it; jsonschema is imported only to word a violation
+    probe = ("import yaml\nfrom hifihead import schemas\nfrom hifihead.errors import InputError\n"
+             f"config = yaml.safe_load(open({str(REPO / 'config.yaml')!r}))\n"
+             "schemas.validate(config, schemas.SCHEMA_DIR / 'config.schema.json', 'config.yaml')\n"
+             "assert 'jsonschema' not in sys.modules\n"
+             "try:\n    schemas.validate_format({'format': 'hifihead.capture/1'}, 'hifihead.capture/1', 'x.json')\n"
+             "except InputError as e:\n    assert 'required' in str(e), e\nelse:\n    raise AssertionError\n"
+             "assert 'jsonschema' in sys.modules\nsys.modules.pop('jsonschema')   # leaves the probe's list empty")
     assert _loaded_after(probe) == []
