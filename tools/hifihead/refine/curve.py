@@ -29,7 +29,8 @@ def loss_curve_png(history: list[dict]) -> np.ndarray:
             if f"{net}_{key}" in history[0]:
                 ax2.plot(t, [h[f"{net}_{key}"] for h in history], color=colour, alpha=0.6, label=label)
         ax.legend(loc="upper left", fontsize=7)
-        ax2.legend(loc="upper right", fontsize=7)
+        if ax2.lines:                   # a history without GAN or detail terms has none
+            ax2.legend(loc="upper right", fontsize=7)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
