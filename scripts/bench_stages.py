@@ -9,8 +9,9 @@ per-capture rules, ``scripts/bench_pipeline.py``), but reads its upstream folder
 ``--work``, so optimize need not run and every stage of both trees sees the same inputs.
 The trees take turns stage by stage and run by run, so both see the same load on a shared
 machine; each tree runs with ``PYTHONPATH=TREE/tools``. Per stage and tree the medians of
-CPU (user + sys of the process tree), wall and peak RSS are printed as a markdown table,
-with the load range, and the stage folders of the first run are left under
+CPU (user + sys of the process tree), wall, peak RSS and exit (seconds from the stage's last
+line in its log to the end of its process: the interpreter's teardown) are printed as a
+markdown table, with the load range, and the stage folders of the first run are left under
 ``WORK/<tree>/1/`` for ``scripts/compare_outputs.py``.
 """
 
@@ -22,6 +23,7 @@ import re
 import statistics
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,6 +74,7 @@ def main() -> None:
     commands = [tree_commands(t, a.capture) for t in trees]
     inputs = a.inputs.resolve()
     m: dict[tuple[str, str], list] = {}
+    exits: dict[tuple[str, str], list[float]] = {}
     for run in range(1, a.runs + 1):
         for rule in a.stages:
             for tree, name, cmds in zip(trees, names, commands):
@@ -82,15 +85,17 @@ def main() -> None:
                 os.environ["PYTHONPATH"] = str(tree / "tools")      # measure_command passes os.environ on
                 r = measure_command(["bash", "-c", "set -euo pipefail; " + localise(command, a.capture, inputs, out)],
                                     cwd=tree)
+                ended = time.time()
                 if r.returncode != 0:
                     sys.exit(f"{rule} failed in {tree} ({r.returncode}); log {out}.log")
                 m.setdefault((rule, name), []).append(r)
+                exits.setdefault((rule, name), []).append(ended - Path(f"{out}.log").stat().st_mtime)
                 print(f"run {run} {rule:<14} {name:<20} CPU {r.cpu_s:6.2f} s  wall {r.wall_s:6.2f} s  "
                       f"RSS {r.rss_mb:5.0f} MB  load {r.load:.1f}", flush=True)
     med = statistics.median
     print(f"\nmedians of {a.runs} runs, {' -> '.join(names)} (inputs {inputs})\n")
-    print("| stage | CPU s | wall s | peak RSS MB | load (1 min) |")
-    print("|---|---|---|---|---|")
+    print("| stage | CPU s | wall s | peak RSS MB | exit s | load (1 min) |")
+    print("|---|---|---|---|---|---|")
     sums = [[0.0, 0.0] for _ in names]
     for rule in a.stages:
         cols = [m[(rule, n)] for n in names]
@@ -100,8 +105,9 @@ def main() -> None:
         loads = [x.load for c in cols for x in c]
         cell = lambda f, p: " -> ".join(f"{med(f(x) for x in c):.{p}f}" for c in cols)  # noqa: E731
         print(f"| {rule.replace('_', '-')} | {cell(lambda x: x.cpu_s, 2)} | {cell(lambda x: x.wall_s, 1)} "
-              f"| {cell(lambda x: x.rss_mb, 0)} | {min(loads):.0f}-{max(loads):.0f} |")
-    print(f"| **sum** | {' -> '.join(f'{s[0]:.2f}' for s in sums)} | {' -> '.join(f'{s[1]:.1f}' for s in sums)} | | |")
+              f"| {cell(lambda x: x.rss_mb, 0)} | {' -> '.join(f'{med(exits[(rule, n)]):.2f}' for n in names)} "
+              f"| {min(loads):.0f}-{max(loads):.0f} |")
+    print(f"| **sum** | {' -> '.join(f'{s[0]:.2f}' for s in sums)} | {' -> '.join(f'{s[1]:.1f}' for s in sums)} | | | |")
 
 
 if __name__ == "__main__":
