@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import numbers
+import operator
 import os
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -189,17 +190,19 @@ def _pattern(value, schema, root, refs):
     return lambda x: not isinstance(x, str) or search(x) is not None
 
 
-def _items(value, schema, root, refs):
-    item = _compile(value, root, refs)
-    return lambda x: not isinstance(x, list) or all(map(item, x))
+def _each(container: type):
+    """``items`` (list) and ``propertyNames`` (dict: its keys): every element fits the subschema."""
+    def make(value, schema, root, refs):
+        sub = _compile(value, root, refs)
+        return lambda x: not isinstance(x, container) or all(map(sub, x))
+    return make
 
 
-def _min_items(value, schema, root, refs):
-    return lambda x: not isinstance(x, list) or len(x) >= value
-
-
-def _max_items(value, schema, root, refs):
-    return lambda x: not isinstance(x, list) or len(x) <= value
+def _size(container: type, fails):
+    """min/maxItems (list) and min/maxProperties (dict)."""
+    def make(value, schema, root, refs):
+        return lambda x: not isinstance(x, container) or not fails(len(x), value)
+    return make
 
 
 def _unique_items(value, schema, root, refs):
@@ -250,19 +253,6 @@ def _required(value, schema, root, refs):
     return lambda x: not isinstance(x, dict) or all(k in x for k in value)
 
 
-def _property_names(value, schema, root, refs):
-    sub = _compile(value, root, refs)
-    return lambda x: not isinstance(x, dict) or all(map(sub, x))
-
-
-def _min_properties(value, schema, root, refs):
-    return lambda x: not isinstance(x, dict) or len(x) >= value
-
-
-def _max_properties(value, schema, root, refs):
-    return lambda x: not isinstance(x, dict) or len(x) <= value
-
-
 def _one_of(value, schema, root, refs):
     subs = [_compile(v, root, refs) for v in value]
     return lambda x: sum(1 for sub in subs if sub(x)) == 1
@@ -302,14 +292,15 @@ def _ref(value, schema, root, refs):
 
 _KEYWORDS = {
     "type": _type, "const": _const, "enum": _enum,
-    "minimum": _bound(lambda x, b: x < b), "maximum": _bound(lambda x, b: x > b),
-    "exclusiveMinimum": _bound(lambda x, b: x <= b), "exclusiveMaximum": _bound(lambda x, b: x >= b),
+    "minimum": _bound(operator.lt), "maximum": _bound(operator.gt),
+    "exclusiveMinimum": _bound(operator.le), "exclusiveMaximum": _bound(operator.ge),
     "multipleOf": _multiple_of, "pattern": _pattern,
-    "items": _items, "minItems": _min_items, "maxItems": _max_items, "uniqueItems": _unique_items,
+    "items": _each(list), "minItems": _size(list, operator.lt), "maxItems": _size(list, operator.gt),
+    "uniqueItems": _unique_items,
     "contains": _contains,
     "required": _required, "properties": _properties, "patternProperties": _pattern_properties,
-    "additionalProperties": _additional_properties, "propertyNames": _property_names,
-    "minProperties": _min_properties, "maxProperties": _max_properties,
+    "additionalProperties": _additional_properties, "propertyNames": _each(dict),
+    "minProperties": _size(dict, operator.lt), "maxProperties": _size(dict, operator.gt),
     "oneOf": _one_of, "anyOf": _any_of, "allOf": _all_of, "not": _not, "$ref": _ref,
 }
 # cheap tests first: a wrong type fails before a descent into the properties
