@@ -156,7 +156,8 @@ def _exit_at_once() -> None:
     profiler or tracer (``python -m cProfile``, coverage), which write their results at exit."""
     import threading
     mp = sys.modules.get("multiprocessing")
-    if threading.active_count() > sum(t.daemon for t in threading.enumerate()) + 1 \
+    main = threading.main_thread()
+    if any(t is not main and not t.daemon for t in threading.enumerate()) \
             or (mp is not None and mp.active_children()) \
             or sys.getprofile() is not None or sys.gettrace() is not None:
         return
