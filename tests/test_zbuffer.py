@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from hifihead.capture.camera import Intrinsics
-from hifihead.render.zbuffer import rasterize
+from hifihead.render.zbuffer import perspective_depth, rasterize
 
 
 def test_single_triangles_coverage_barycentrics_and_occlusion():
@@ -45,6 +45,30 @@ def test_matches_open3d_ray_casting_on_the_head(ict_model):
     both = ours.mask & ref.mask
     assert (ours.triangle[both] == ref.triangle[both]).mean() > 0.999
     assert np.abs(ours.depth[both] - ref.depth[both]).max() < 1e-4
+
+
+def test_perspective_depth_is_rasterizes_depth_on_the_head(ict_model):
+    # the depth-only z-buffer of the views' visibility: rasterize's coverage and nearest depth
+    # (to its float32 barycentrics' rounding); a corner behind the camera drops the triangle
+    K = Intrinsics(fx=600.0, fy=600.0, cx=159.5, cy=199.5, width=320, height=400)
+    a = np.radians(-35.0)
+    R = np.diag([1.0, -1.0, -1.0]) @ np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    mean = np.asarray(ict_model.mean, np.float64)
+    V = (mean - mean.mean(0)) @ R.T + [0.0, 0.0, 0.45]
+    xy = np.stack([K.fx * V[:, 0] / V[:, 2] + K.cx, K.fy * V[:, 1] / V[:, 2] + K.cy], axis=1)
+    ref = rasterize(xy, ict_model.triangles, K.width, K.height, depth=V[:, 2])
+    z = perspective_depth(xy, ict_model.triangles, K.width, K.height, V[:, 2])
+    hit = np.isfinite(z)
+    assert ref.mask.sum() > 20000
+    assert (hit != ref.mask).sum() <= 0.0005 * ref.mask.sum()
+    both = hit & ref.mask
+    assert np.abs(z[both] - ref.depth[both]).max() < 2e-5
+    assert (z[~hit] == np.inf).all()
+    tri = np.array([[0, 1, 2], [3, 4, 5]])
+    xy2 = np.array([[1.0, 1.0], [15.0, 1.0], [1.0, 15.0], [2.0, 2.0], [18.0, 2.0], [2.0, 18.0]])
+    z2 = perspective_depth(xy2, tri, 20, 20, np.array([1.0, 1.0, 1.0, 0.5, 0.5, -0.5]))
+    np.testing.assert_allclose(z2[np.isfinite(z2)], 1.0)
+    assert np.isfinite(z2).sum() == (rasterize(xy2, tri[:1], 20, 20).triangle == 0).sum()
 
 
 def test_uv_layout_matches_open3d(ict_model):

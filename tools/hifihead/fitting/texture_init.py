@@ -20,7 +20,7 @@ import numpy as np
 
 from ..capture.camera import Intrinsics
 from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy
-from ..render.zbuffer import rasterize
+from ..render.zbuffer import perspective_depth
 
 
 @dataclass
@@ -72,12 +72,13 @@ def view_visibility(vertices_cam: np.ndarray, triangles: np.ndarray, K: Intrinsi
     pose error there samples background."""
     V = np.asarray(vertices_cam, np.float64)
     vz = np.where(V[:, 2] > 1e-9, V[:, 2], 1.0)
-    frag = rasterize(np.stack([K.fx * V[:, 0] / vz + K.cx, K.fy * V[:, 1] / vz + K.cy], axis=1), triangles,
-                     K.width, K.height, depth=V[:, 2])
-    solid = frag.mask.astype(np.uint8)
+    z = perspective_depth(np.stack([K.fx * V[:, 0] / vz + K.cx, K.fy * V[:, 1] / vz + K.cy], axis=1), triangles,
+                          K.width, K.height, V[:, 2])
+    covered = np.isfinite(z)
+    solid = covered.astype(np.uint8)
     if edge_px > 0:
         solid = cv2.erode(solid, np.ones((2 * edge_px + 1,) * 2, np.uint8))
-    return Visibility(frag.depth, solid)
+    return Visibility(np.where(covered, z, 0.0).astype(np.float32), solid)
 
 
 def unwrap_view(vertices_cam: np.ndarray, normals_cam: np.ndarray | None, triangles: np.ndarray,

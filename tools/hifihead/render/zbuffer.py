@@ -8,7 +8,8 @@ coordinates (OpenCV's convention); a pixel belongs to a triangle when its centre
 or on an edge. Every triangle's candidate pixels are generated at once, row by row of its
 clipped bounding box (the columns between its edges, solved from its edge functions),
 tested with the edge functions, and the nearest candidate per pixel wins.
-``orthographic_depth`` is the depth-only z-buffer of a parallel projection.
+``orthographic_depth`` and ``perspective_depth`` are depth-only z-buffers (a parallel and a
+pinhole projection): spans solved per row and no barycentrics, about twice as fast.
 """
 
 from __future__ import annotations
@@ -112,6 +113,25 @@ def orthographic_depth(xy: np.ndarray, triangles: np.ndarray, width: int, height
         i = np.arange(len(row), dtype=idx) - np.repeat((np.cumsum(n) - n).astype(idx), n)
         np.minimum.at(zbuf, pix0.astype(idx)[row] + i, first[row] + slope[row] * i)
     return zbuf.reshape(height, width)
+
+
+def perspective_depth(xy: np.ndarray, triangles: np.ndarray, width: int, height: int,
+                      depth: np.ndarray) -> np.ndarray:
+    """(height, width) float64 view depth z of the nearest surface at each pixel of a pinhole
+    projection, inf where none: xy (N, 2) pixel coordinates, depth (N,) positive view depths.
+    The depth ``rasterize(..., depth=)`` gives (1/z interpolates linearly on screen, so the
+    nearest surface is the largest 1/z), without its barycentrics; coverage as
+    ``orthographic_depth``'s. Triangles with a corner at z <= 0 are skipped, as there."""
+    tri = np.asarray(triangles, np.int64)
+    z = np.asarray(depth, np.float64)
+    front = z > 1e-9
+    tri = tri[front[tri].all(axis=1)]
+    # the nearest surface has the largest 1/z: the z-buffer of -1/z, its minimum
+    inv = orthographic_depth(xy, tri, width, height, -1.0 / np.where(front, z, 1.0))
+    out = np.full(inv.shape, np.inf)
+    hit = np.isfinite(inv)
+    out[hit] = -1.0 / inv[hit]
+    return out
 
 
 def _setup(xy: np.ndarray, tri: np.ndarray, width: int,
