@@ -13,7 +13,8 @@ rule fit_init:
         hifihead=HIFIHEAD,
     log:
         f"logs/{{capture}}/fit_init.log",
-    threads: 1
+    # the views' unwraps in two processes (fit-init runs alone in the per-capture DAG)
+    threads: 2
     resources:
         mem_mb=2000,
         runtime=10,
@@ -21,4 +22,4 @@ rule fit_init:
         "../envs/hifihead.yaml"
     shell:
         "{params.hifihead} fit-init {input.views:q} --out {output.fit:q} --model {input.model:q} "
-        "--albedo {input.albedo:q} > {log:q} 2>&1"
+        "--albedo {input.albedo:q} --workers {threads} > {log:q} 2>&1"

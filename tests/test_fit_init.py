@@ -277,6 +277,34 @@ def test_fit_init_cli_end_to_end(ict_model, ict_model_dir, tmp_path, run_cli):
     assert json.loads((out / "mesh_front.json").read_text())["camera"] == "upright"
 
 
+def test_fit_init_in_two_processes_writes_the_same_files_and_reports_a_worker_s_bad_input(
+        ict_model, ict_model_dir, tmp_path, run_cli):
+    rng = np.random.default_rng(4)
+    views_dir = tmp_path / "views"
+    _write_views(ict_model, ict_model.shape(rng.standard_normal(100) * 0.5), views_dir, rng)
+    outs = {}
+    for workers in (1, 2):          # two views: the second ("left") is unwrapped in the worker
+        outs[workers] = tmp_path / f"fit{workers}"
+        res = run_cli("fit-init", views_dir, "--out", outs[workers], "--model", ict_model_dir,
+                      "--resolution", "64", "--workers", str(workers))
+        assert res.exit_code == 0, res.output
+    files = sorted(p.relative_to(outs[1]) for p in outs[1].rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(outs[2]) for p in outs[2].rglob("*") if p.is_file())
+    for f in files:
+        if f.name != "fit-init.json":
+            assert (outs[1] / f).read_bytes() == (outs[2] / f).read_bytes(), f
+    docs = [json.loads((outs[w] / "fit-init.json").read_text()) for w in (1, 2)]
+    for d in docs:
+        d.pop("timings")
+    assert docs[0] == docs[1]
+    # a view the worker reads is broken: the one error line names it, nothing is written
+    (views_dir / "left" / "color.png").write_bytes(b"not a png")
+    res = run_cli("fit-init", views_dir, "--out", tmp_path / "bad", "--model", ict_model_dir,
+                  "--resolution", "64", "--workers", "2")
+    assert res.exit_code == 2 and "left/color.png" in res.output + (res.stderr or "")
+    assert not (tmp_path / "bad").exists()
+
+
 def test_fit_init_missing_views_is_an_input_error(ict_model_dir, tmp_path, run_cli):
     res = run_cli("fit-init", tmp_path / "nope", "--out", tmp_path / "o", "--model", ict_model_dir)
     assert res.exit_code == 2 and "views.json" in res.output + (res.stderr or "")

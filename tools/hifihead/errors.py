@@ -32,6 +32,9 @@ class InputError(Exception):
         self.problem = problem
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
+    def __reduce__(self):       # picklable: raised in a worker process, reported by the parent
+        return type(self), (self.path, self.problem)
+
 
 class OutputError(Exception):
     """An output could not be written: ``path`` is the file or folder as the user will look for

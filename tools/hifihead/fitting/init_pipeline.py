@@ -17,6 +17,7 @@ from ..errors import InputError
 from ..geometry import vertex_normals
 from ..model import package
 from ..parallel import one_blas_thread as _one_blas_thread   # small K x 3L matrices
+from ..parallel import process_pool
 from ..render.uv import nearest_inside_approx
 from . import landmarks as L
 from . import shape_init, texture_init
@@ -40,18 +41,67 @@ def view_landmarks(views: list[dict], model: package.MorphableModel) -> list[sha
     return out
 
 
+def unwrap(views_dir: Path, view: dict, pose: np.ndarray, vertices: np.ndarray, triangles: np.ndarray,
+           layout: texture_init.TexelLayout, texels_model: tuple[np.ndarray, np.ndarray]
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One view's partial texture: colour (R, R, 3), cos weight (R, R) and the landmark hull
+    at its texels (R, R) bool. vertices (N, 3) the fitted shape (model coordinates), pose the
+    4x4 model -> camera, texels_model the layout's (points, normals) baked on that shape."""
+    K = Intrinsics.from_json(view["color_intrinsics"])
+    img = artefacts.read_image(views_dir / view["color"])
+    if img.ndim != 3 or img.shape[0] != K.height or img.shape[1] != K.width:
+        raise InputError(views_dir / view["color"], f"image shape {img.shape} does not match its intrinsics")
+    lin = srgb_decode_8bit(img[..., :3])
+    R, t = pose[:3, :3], pose[:3, 3]
+    P, N = texels_model
+    col, w, pix = texture_init.unwrap_view(vertices @ R.T + t, None, triangles, layout, lin, K,
+                                           texels=(P @ R.T + t, N @ R.T))
+    pts2d = np.array([[np.nan, np.nan] if p is None else p for p in view["landmarks"]["points2d"]], np.float64)
+    return col, w, texture_init.sample_mask(texture_init.hull_mask(pts2d, K), pix)
+
+
+_SHARED: dict = {}      # unwrap's common arguments, inherited by a forked worker (not pickled)
+
+
+def _share(*common) -> None:
+    _SHARED["common"] = common
+
+
+def _unwrap_shared(jobs: list[tuple[dict, np.ndarray]]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    views_dir, vertices, triangles, layout, texels = _SHARED["common"]
+    return [unwrap(views_dir, v, T, vertices, triangles, layout, texels) for v, T in jobs]
+
+
+def unwrap_views(views_dir: Path, views: list[dict], poses: list[np.ndarray], vertices: np.ndarray,
+                 triangles: np.ndarray, layout: texture_init.TexelLayout,
+                 texels_model: tuple[np.ndarray, np.ndarray], workers: int = 1) -> list[tuple]:
+    """``unwrap`` of every view, in order. With ``workers`` 2 the second half of the views is
+    unwrapped in a second process while this one does the first: the unwraps are numpy and
+    OpenCV calls on arrays of ~0.3 M texels that hold the GIL between them, so two threads do
+    not run them faster (measured), two processes do."""
+    jobs = list(zip(views, poses))
+    if workers < 2 or len(jobs) < 2:
+        return [unwrap(views_dir, v, T, vertices, triangles, layout, texels_model) for v, T in jobs]
+    half = (len(jobs) + 1) // 2
+    with process_pool(1, _share, (views_dir, vertices, triangles, layout, texels_model)) as pool:
+        rest = pool.submit(_unwrap_shared, jobs[half:])
+        first = [unwrap(views_dir, v, T, vertices, triangles, layout, texels_model) for v, T in jobs[:half]]
+        return first + rest.result()
+
+
 def run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None = None,
         resolution: int = 512, n_components: int | None = None, shape_reg: float = 1.0,
-        albedo_reg: float = 1.0, iterations: int = 8, levels: int = 5) -> dict:
-    """Run fit-init; writes OUT atomically and returns the fit-init.json document."""
+        albedo_reg: float = 1.0, iterations: int = 8, levels: int = 5, workers: int = 1) -> dict:
+    """Run fit-init; writes OUT atomically and returns the fit-init.json document. ``workers``:
+    processes that unwrap the views (``unwrap_views``)."""
     with _one_blas_thread():
         return _run(views_dir, out, model_dir, albedo_dir, resolution, n_components, shape_reg,
-                    albedo_reg, iterations, levels)
+                    albedo_reg, iterations, levels, workers)
 
 
 def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, resolution: int,
          n_components: int | None, shape_reg: float, albedo_reg: float, iterations: int,
-         levels: int) -> dict:
+         levels: int, workers: int) -> dict:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     doc = artefacts.read_json(views_dir / "views.json", VIEWS_FORMAT)
@@ -80,20 +130,9 @@ def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
 
     t1 = time.perf_counter()
     layout = texture_init.texel_layout(model.uv, model.triangle_uv, model.face_triangles(), resolution)
-    colours, weights, hulls = [], [], []
-    P_model, N_model = texture_init.bake_texels(layout, V, Nrm, model.triangles)   # once, moved per view
-    for v, T in zip(views, fit.poses):
-        K = Intrinsics.from_json(v["color_intrinsics"])
-        img = artefacts.read_image(views_dir / v["color"])
-        if img.ndim != 3 or img.shape[0] != K.height or img.shape[1] != K.width:
-            raise InputError(views_dir / v["color"], f"image shape {img.shape} does not match its intrinsics")
-        lin = srgb_decode_8bit(img[..., :3])
-        R, t = T[:3, :3], T[:3, 3]
-        texels = (P_model @ R.T + t, N_model @ R.T)
-        col, w, pix = texture_init.unwrap_view(V @ R.T + t, None, model.triangles, layout, lin, K, texels=texels)
-        pts2d = np.array([[np.nan, np.nan] if p is None else p for p in v["landmarks"]["points2d"]], np.float64)
-        hulls.append(texture_init.sample_mask(texture_init.hull_mask(pts2d, K), pix))
-        colours.append(col), weights.append(w)
+    texels = texture_init.bake_texels(layout, V, Nrm, model.triangles)   # once, moved per view
+    unwrapped = unwrap_views(views_dir, views, fit.poses, V, model.triangles, layout, texels, workers)
+    colours, weights, hulls = (list(x) for x in zip(*unwrapped))
     masks = texture_init.view_masks(weights, hulls, front=front)
     blend, covered = texture_init.pyramid_blend(colours, masks, levels=levels)
     blend = np.clip(blend, 0.0, 1.0)

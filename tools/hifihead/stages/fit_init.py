@@ -41,8 +41,10 @@ import click
                    "spread of the MediaPipe-to-model table).")
 @click.option("--albedo-reg", type=float, default=1.0, show_default=True,
               help="Ridge weight of the albedo prior (1 = MAP with 0.05 texel noise).")
+@click.option("--workers", type=int, default=2, show_default=True,
+              help="Processes that unwrap the views (1: this one alone; the files are the same).")
 def fit_init(views: Path, out: Path, model_dir: Path, albedo_dir: Path | None, resolution: int,
-             components: int | None, shape_reg: float, albedo_reg: float) -> None:
+             components: int | None, shape_reg: float, albedo_reg: float, workers: int) -> None:
     """Fit the morphable model to the views selected in VIEWS (a select-frames folder).
 
     Shape: ridge regression of the identity coefficients to the views' depth-lifted 3D
@@ -67,8 +69,10 @@ def fit_init(views: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
 
     if resolution < 16:
         raise click.BadParameter("must be at least 16", param_hint="--resolution")
+    if workers < 1:
+        raise click.BadParameter("must be at least 1", param_hint="--workers")
     doc = init_pipeline.run(views, out, model_dir, albedo_dir, resolution=resolution, n_components=components,
-                            shape_reg=shape_reg, albedo_reg=albedo_reg)
+                            shape_reg=shape_reg, albedo_reg=albedo_reg, workers=workers)
     rms = ", ".join(f"{p['group']} {p['rms_mm']:.1f}" for p in doc["poses"])
     click.echo(f"wrote {out / 'fit-init.json'}: landmark RMS mm {rms}; texture coverage "
                f"{100 * doc['texture']['coverage']:.0f}%; {doc['timings']['total_s']:.2f} s")
