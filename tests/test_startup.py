@@ -16,7 +16,8 @@ import pytest
 from conftest import REPO
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
-HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash", "jsonschema")
+HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash", "jsonschema",
+         "scipy.spatial", "scipy.ndimage")         # ~0.1-0.2 s each beside scipy.sparse
 STAGES = ("ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps", "complete_head",
           "rig", "hair", "head_textures", "export")
 
@@ -39,7 +40,7 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.frames.pipeline", ("open3d", "torch")),       # select-frames: umeyama, not the ICP surface
     ("hifihead.texture.pipeline", ("open3d", "torch")),
     ("hifihead.head.pipeline", ("open3d", "torch")),
-    ("hifihead.head.texturing", ("open3d", "torch")),
+    ("hifihead.head.texturing", ("open3d", "torch", "scipy.spatial", "scipy.ndimage")),   # head-textures: sparse only
     ("hifihead.fitting.optimize", ("numba", "open3d")),      # its visibility is render.zbuffer's
     ("hifihead.fitting.geometry_worker", ("torch", "open3d")),   # forked before torch's import
     ("hifihead.refine.infer", ("open3d", "torch")),          # CPU inference: refine/forward.py

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy import sparse
-from scipy.spatial import cKDTree
 
 
 def mirror_map(vertices: np.ndarray, groups: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -19,6 +18,8 @@ def mirror_map(vertices: np.ndarray, groups: list[tuple[np.ndarray, np.ndarray]]
     Returns (partner (N,) int64, distance (N,) float64: how far the mirrored vertex lies from
     its partner; vertices in no group map to themselves with distance 0).
     """
+    from scipy.spatial import cKDTree      # here: ~0.1 s of import the topology's other users skip
+
     partner = np.arange(len(vertices))
     dist = np.zeros(len(vertices))
     mirrored = vertices * np.array([-1.0, 1.0, 1.0])

@@ -10,7 +10,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import ndimage
 
 from ..model.package import MorphableModel
 from ..render.uv import bake_triangle_attribute, bake_vertex_attribute, nearest_inside, uv_rasterize, uv_to_pixel
@@ -120,6 +119,8 @@ def _triangle_frames(model: MorphableModel, tris: np.ndarray, resolution: int) -
 
 def build_face_uv(model: MorphableModel, resolution: int) -> FaceUV:
     """Rasterise and bake the face tile at ``resolution`` (about 3 s at 2048)."""
+    from scipy import ndimage     # here: the stages that use face_triangles alone need no scipy
+
     tris = face_triangles(model)
     local_id, bary = uv_rasterize(model.uv, model.triangle_uv[tris], resolution, FACE_TILE)
     inside = local_id >= 0

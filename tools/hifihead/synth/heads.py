@@ -23,15 +23,16 @@ bumps: roughly, never exactly, symmetric.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..geometry import vertex_normals
-from scipy import linalg, sparse
-from scipy.spatial import cKDTree
-
 from ..model.package import MorphableModel
 from ..model.topology import smooth_falloff
+
+if TYPE_CHECKING:      # scipy is imported where it is used: the stages that read part lists need none
+    from scipy import sparse
 
 DETAIL_REGIONS = ("nose", "mouth", "eye_left", "eye_right", "cheek_left", "cheek_right", "jaw")
 # region -> its mirror image; the first of each pair is drawn, the second mirrored from it
@@ -78,6 +79,8 @@ def part_vertices(model: MorphableModel, names: tuple[str, ...] | list[str]) -> 
 
 
 def _distance_to(points: np.ndarray, targets: np.ndarray) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
     if len(targets) == 0:
         return np.full(len(points), np.inf)
     return cKDTree(targets).query(points)[0]
@@ -129,6 +132,8 @@ def _region_weights(model: MorphableModel, spec: DetailSpec) -> dict[str, np.nda
     inner = np.maximum.reduce([w["nose"], w["mouth"], w["eye_left"], w["eye_right"]])
     # cheeks: around the middle of under-eye, nose wing, mouth corner and jaw landmarks
     # (the landmarks' mean lies inside the head: take the skin vertex nearest to it)
+    from scipy.spatial import cKDTree
+
     skin = np.flatnonzero(face)
     for side, idx in (("cheek_left", [46, 35, 54, 13, 14]), ("cheek_right", [41, 31, 48, 3, 2])):
         centre = mean[skin[cKDTree(mean[skin]).query(lm[idx].mean(axis=0))[1]]]
@@ -175,6 +180,9 @@ def smoothing_matrix(model: MorphableModel, sigma_mm: float) -> sparse.csr_matri
     """Row-normalised Gaussian averaging (N, N) over vertices within 2.5 sigma (mean shape):
     averaged normals turn the nostrils' and lips' inner surfaces with the outside, so a
     displacement along them cannot fold a thin part through itself."""
+    from scipy import sparse
+    from scipy.spatial import cKDTree
+
     def make():
         face = np.flatnonzero(model.regions["face_A"] > 0.5)
         tree = cKDTree(model.mean[face])
@@ -239,6 +247,8 @@ def draw_detail(model: MorphableModel, rng: np.random.Generator, spec: DetailSpe
 def _face_basis(model: MorphableModel) -> tuple[np.ndarray, np.ndarray, tuple]:
     """(face_A vertex indices (M,), identity basis there (3M, K), Cholesky factor of its Gram
     matrix): the normal equations are fast and well conditioned for PCA modes."""
+    from scipy import linalg
+
     def make():
         face = np.flatnonzero(model.regions["face_A"] > 0.5)
         a = np.asarray(model.identity[:, face], np.float64).reshape(len(model.identity), -1).T
@@ -250,6 +260,8 @@ def basis_residual(model: MorphableModel, displacement: np.ndarray) -> np.ndarra
     """The part (N, 3) of a displacement that no identity combination can represent, where an
     RGB-D fit sees it: the least-squares residual d - B (B^T B)^-1 B^T d over the narrow face
     (face_A, metres; 0 elsewhere, where the basis is left free)."""
+    from scipy import linalg
+
     face, a, cho = _face_basis(model)
     d = np.asarray(displacement, np.float64)[face].reshape(-1)
     out = np.zeros((model.n_vertices, 3))
