@@ -7,7 +7,9 @@ Each stage runs as Snakemake would run it (the shell command of the tree's own d
 per-capture rules, ``scripts/bench_pipeline.py``), but reads its upstream folders from
 ``--inputs`` (a finished results/CAPTURE, e.g. of the main checkout) and writes under
 ``--work``, so optimize need not run and every stage of both trees sees the same inputs.
-The trees take turns stage by stage and run by run, so both see the same load on a shared
+The trees take turns stage by stage and run by run, in ABBA order (the first tree first in
+odd runs, second in even ones: on this machine the first of two back-to-back runs of a stage
+was the slower by up to 0.4 s whichever tree it was), so both see the same load on a shared
 machine; each tree runs with ``PYTHONPATH=TREE/tools``. Per stage and tree the medians of
 CPU (user + sys of the process tree), wall, peak RSS and exit (seconds from the stage's last
 line in its log to the end of its process: the interpreter's teardown) are printed as a
@@ -76,8 +78,9 @@ def main() -> None:
     m: dict[tuple[str, str], list] = {}
     exits: dict[tuple[str, str], list[float]] = {}
     for run in range(1, a.runs + 1):
+        turn = list(zip(trees, names, commands))
         for rule in a.stages:
-            for tree, name, cmds in zip(trees, names, commands):
+            for tree, name, cmds in (turn if run % 2 else turn[::-1]):
                 command, folder = cmds[rule]
                 out = a.work.resolve() / name / str(run) / folder
                 subprocess.run(["rm", "-rf", str(out)], check=True)
