@@ -30,7 +30,9 @@ own start-up and scheduling count: per run the wall, the CPU of the whole proces
 ``RESULTS/bench_dag.json``; the wall of a dry run (Snakemake parsing the workflow and building
 the DAG, no job) is printed beside it.
 
-``--compare BEFORE AFTER`` prints two such records side by side (markdown). ``--imports``
+``--compare BEFORE AFTER`` prints two such records side by side (markdown). Every mode runs the
+stages with ``PYTHONPATH=<this checkout>/tools``, so a worktree of another commit that shares the
+venv measures its own code (without it, the venv's editable install decides). ``--imports``
 instead times ``import hifihead.stages.<stage>`` in a fresh interpreter
 (wall and CPU of the import statement alone, median of the runs) and lists which of the
 heavy libraries (torch, open3d, mediapipe, cv2, OpenImageIO, scipy, numba) it loaded.
@@ -241,6 +243,9 @@ def main() -> None:
     a = ap.parse_args()
     if a.runs < 1:
         ap.error("--runs must be >= 1")
+    # the stages (and Snakemake's jobs) import this checkout's hifihead: a second worktree that
+    # shares the venv would otherwise run the code the venv's editable install points to
+    os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO / "tools"), os.environ.get("PYTHONPATH")]))
     if a.compare:
         return compare(*a.compare)
     (imports if a.imports else dag if a.dag else pipeline)(a)

@@ -11,3 +11,19 @@ def test_8bit_decode_is_the_transfer_function_of_every_value():
     assert np.allclose(np.round(srgb_encode(lin) * 255), img)
     # other integer types keep the arithmetic (values 0..255 assumed)
     assert np.array_equal(srgb_decode_8bit(img.astype(np.uint16)), lin)
+
+
+def test_encode_is_the_transfer_function_formula():
+    # the in-place encoding has the values of the formula as numpy evaluates it, bit for bit
+    def formula(v):
+        x = np.clip(np.asarray(v), 0, 1)
+        return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055).astype(x.dtype)
+
+    rng = np.random.default_rng(0)
+    f32 = np.concatenate([rng.random(200_000, dtype=np.float32) ** 3, np.float32([0, 0.0031308, 1, -0.5, 2, np.nan]),
+                          np.nextafter(np.float32(0.0031308), np.float32([0, 1]))])
+    for x in (f32, f32.astype(np.float64), f32.reshape(-1, 2)):
+        got = srgb_encode(x)
+        assert got.dtype == x.dtype and got.shape == x.shape
+        np.testing.assert_array_equal(got, formula(x))
+    assert float(srgb_encode(0.5)) == float(formula(0.5))
