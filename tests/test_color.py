@@ -1,6 +1,6 @@
 import numpy as np
 
-from hifihead.color import srgb_decode, srgb_decode_8bit, srgb_encode
+from hifihead.color import srgb_decode, srgb_decode_8bit, srgb_encode, srgb_encode_8bit
 
 
 def test_8bit_decode_is_the_transfer_function_of_every_value():
@@ -27,3 +27,10 @@ def test_encode_is_the_transfer_function_formula():
         assert got.dtype == x.dtype and got.shape == x.shape
         np.testing.assert_array_equal(got, formula(x))
     assert float(srgb_encode(0.5)) == float(formula(0.5))
+
+
+def test_8bit_encode_is_the_previews_rounding():
+    rng = np.random.default_rng(1)
+    x = np.concatenate([rng.random(100_000, dtype=np.float32), np.float32([-1, 0, 1, 2])])
+    for v in (x, x.astype(np.float64)):
+        np.testing.assert_array_equal(srgb_encode_8bit(v), np.round(srgb_encode(np.clip(v, 0, 1)) * 255).astype(np.uint8))

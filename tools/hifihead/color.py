@@ -24,6 +24,14 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     return out
 
 
+def srgb_encode_8bit(linear: np.ndarray) -> np.ndarray:
+    """Linear [0, 1] (values outside clipped) -> 8-bit sRGB uint8, rounded to nearest (even on
+    ties): the PNG previews' encoding."""
+    out = srgb_encode(linear)
+    out *= 255
+    return np.rint(out, out=out).astype(np.uint8)
+
+
 def srgb_decode(encoded: np.ndarray) -> np.ndarray:
     """sRGB-encoded [0, 1] -> linear [0, 1]; values outside are clipped."""
     x = np.clip(_float(encoded), 0, 1)

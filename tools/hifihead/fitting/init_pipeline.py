@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import artefacts
 from ..capture.camera import Intrinsics
-from ..color import srgb_decode_8bit, srgb_encode
+from ..color import srgb_decode_8bit, srgb_encode_8bit
 from ..errors import InputError
 from ..geometry import vertex_normals
 from ..model import package
@@ -158,16 +158,16 @@ def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
         artefacts.write_json(tmp / "mesh_front.json", {"reference_frame": int(views[front]["frame"]),
                                                        "camera": "upright"})
         artefacts.write_exr(tmp / "texture.exr", filled)
-        artefacts.write_image(tmp / "texture.png", _png(filled))
+        artefacts.write_image(tmp / "texture.png", srgb_encode_8bit(filled))
         artefacts.write_image(tmp / "coverage.png", (covered * 255).astype(np.uint8))
         (tmp / "masks").mkdir()
         (tmp / "partial").mkdir()
         for name, m, col, w in zip(names, masks, colours, weights):
             artefacts.write_image(tmp / "masks" / f"{name}.png", (m * 255).astype(np.uint8))
-            artefacts.write_image(tmp / "partial" / f"{name}.png", _png(col * (w > 0)[..., None]))
+            artefacts.write_image(tmp / "partial" / f"{name}.png", srgb_encode_8bit(col * (w > 0)[..., None]))
         if alb is not None:
             artefacts.write_exr(tmp / "albedo_init.exr", fitted)
-            artefacts.write_image(tmp / "albedo_init.png", _png(fitted))
+            artefacts.write_image(tmp / "albedo_init.png", srgb_encode_8bit(fitted))
         timings["total_s"] = time.perf_counter() - t0
         result = {
             "views": str(views_dir), "model": str(model_dir),
@@ -194,6 +194,3 @@ def _run(views_dir: Path, out: Path, model_dir: Path, albedo_dir: Path | None, r
         artefacts.write_json(tmp / "fit-init.json", result, FORMAT)
     return artefacts.read_json(out / "fit-init.json")
 
-
-def _png(linear: np.ndarray) -> np.ndarray:
-    return np.round(srgb_encode(np.clip(linear, 0, 1)) * 255).astype(np.uint8)

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from .. import artefacts
-from ..color import srgb_encode
+from ..color import srgb_encode_8bit
 
 FORMAT = "hifihead.optimize/1"
 
@@ -46,10 +46,6 @@ def init_texture(init_dir: Path, idoc: dict, resolution: int) -> np.ndarray | No
 
 def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
-
-
-def _png(linear: np.ndarray) -> np.ndarray:
-    return np.round(srgb_encode(np.clip(linear, 0, 1)) * 255).astype(np.uint8)
 
 
 def _dots(img: np.ndarray, pts: np.ndarray, colour: tuple[int, int, int], r: int = 1) -> None:
@@ -159,13 +155,13 @@ def write(out: Path, views_dir: Path, init_dir: Path, model_dir: Path, albedo_di
         artefacts.write_json(tmp / "mesh_front.json", {"reference_frame": int(pb.views[front].frame), "camera": "upright"})
         if albedo_map is not None:
             artefacts.write_exr(tmp / "albedo.exr", albedo_map)
-            artefacts.write_image(tmp / "albedo.png", _png(albedo_map))
+            artefacts.write_image(tmp / "albedo.png", srgb_encode_8bit(albedo_map))
         (tmp / "renders").mkdir()
         (tmp / "overlays").mkdir()
         rgb = res.renders.rgb.detach().cpu().numpy()
         mask = res.renders.mask.cpu().numpy()
         for b, v in enumerate(pb.views):
-            r8 = _png(rgb[b])
+            r8 = srgb_encode_8bit(rgb[b])
             artefacts.write_image(tmp / "renders" / f"{v.group}.png", r8)
             inp = np.round(v.srgb * 255).astype(np.uint8)
             ov = np.where(mask[b][..., None], (0.5 * inp + 0.5 * r8).astype(np.uint8), inp)

@@ -36,7 +36,7 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
     y = +v, z = out; half) and normal.png ((n + 1) / 2), at the regional fit's resolution.
     """
     from .. import artefacts
-    from ..color import srgb_encode
+    from ..color import srgb_encode_8bit
     from ..devices import resolve
     from ..errors import InputError
     from ..refine import infer, inputs, package
@@ -60,7 +60,7 @@ def refine_maps(regional: Path, out: Path, networks_dir: Path, tile: int, overla
     t2 = time.perf_counter()
     with artefacts.atomic_dir(out) as tmp:
         artefacts.write_exr(tmp / "albedo.exr", albedo, half=True)
-        artefacts.write_image(tmp / "albedo.png", np.round(srgb_encode(albedo) * 255).astype(np.uint8))
+        artefacts.write_image(tmp / "albedo.png", srgb_encode_8bit(albedo))
         artefacts.write_exr(tmp / "normal.exr", normal, half=True)
         artefacts.write_image(tmp / "normal.png", np.round(np.clip((normal + 1) / 2, 0, 1) * 255).astype(np.uint8))
         doc = {"resolution": fitted.resolution, "uv_tile": 0,

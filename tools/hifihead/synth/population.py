@@ -37,7 +37,7 @@ from ..model import package
 from ..model.package import MorphableModel
 from . import heads, parts, skin
 from .face_uv import FaceUV, build_face_uv
-from ..color import srgb_encode
+from ..color import srgb_encode, srgb_encode_8bit
 
 DATASET_FORMAT = "hifihead.head-dataset/1"
 PARAMS_FORMAT = "hifihead.head-params/1"
@@ -128,7 +128,7 @@ def _preview(img: np.ndarray) -> np.ndarray:
 def write_subject(folder: Path, model: MorphableModel, subject: Subject, params: dict[str, Any]) -> None:
     """Write one subject folder atomically (all files or none)."""
     with artefacts.atomic_dir(folder) as tmp:
-        colors = np.round(srgb_encode(subject.vertex_colors) * 255).astype(np.uint8)
+        colors = srgb_encode_8bit(subject.vertex_colors)
         artefacts.write_ply(tmp / "mesh.ply", subject.shape.vertices, model.triangles, colors=colors)
         artefacts.write_exr(tmp / "albedo.exr", subject.maps.albedo, half=True)
         artefacts.write_exr(tmp / "normal.exr", subject.maps.normal, half=True)

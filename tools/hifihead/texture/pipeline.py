@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import artefacts
-from ..color import srgb_encode
+from ..color import srgb_encode_8bit
 from ..errors import InputError
 from ..model import package
 from . import bases as tb
@@ -31,10 +31,6 @@ VIEWS_FORMAT = "hifihead.views/1"
 OPTIMIZE_FORMAT = "hifihead.optimize/1"
 NORMAL_CONVENTION = ("tangent space: x = +u tangent, y = +v bitangent (up the image, OpenGL / MikkTSpace 'Y+'), "
                      "z = surface normal; EXR unit vectors, PNG (n + 1) / 2")
-
-
-def srgb_png(linear: np.ndarray) -> np.ndarray:
-    return np.round(srgb_encode(np.clip(linear, 0, 1)) * 255).astype(np.uint8)
 
 
 def normal_png(normal: np.ndarray) -> np.ndarray:
@@ -159,11 +155,11 @@ def _run(views_dir: Path, optimize_dir: Path, out: Path, bases_dir: Path, model_
              "weight": "weight_512.png", "coefficients": "coefficients.npz"}
     with artefacts.atomic_dir(out) as tmp:
         artefacts.write_exr(tmp / files["albedo"], albedo, half=True)
-        artefacts.write_image(tmp / files["albedo_preview"], srgb_png(albedo))
+        artefacts.write_image(tmp / files["albedo_preview"], srgb_encode_8bit(albedo))
         artefacts.write_exr(tmp / files["normal"], normal, half=True)
         artefacts.write_image(tmp / files["normal_preview"], normal_png(normal))
         artefacts.write_exr(tmp / files["delit"], tex.albedo)
-        artefacts.write_image(tmp / files["delit_preview"], srgb_png(tex.albedo))
+        artefacts.write_image(tmp / files["delit_preview"], srgb_encode_8bit(tex.albedo))
         artefacts.write_image(tmp / files["weight"], np.round(np.clip(tex.weight, 0, 1) * 255).astype(np.uint8))
         np.savez(tmp / files["coefficients"], **coeffs)
         timings["write_s"] = time.perf_counter() - t
