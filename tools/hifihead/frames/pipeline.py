@@ -5,6 +5,7 @@ See ``stages/select_frames.py`` for the output folder layout.
 
 from __future__ import annotations
 
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -247,7 +248,9 @@ def _run(capture_dir: Path, out: Path, model_dir: Path, settings: Settings, land
                       None if settings.fusion.bilateral else lambda i: frame_depth(i, unfiltered)[0], pool.map)
         chosen, groups = _select(frames, views, scheme, model, settings, video, cap, n_faces,
                                  lambda i: frame_depth(i)[0], fuse)
-    timings["selection"] = time.perf_counter() - t - fuse.seconds
+    # the fusions' seconds are summed over views that run two at a time: the rest of the step's
+    # wall is at least 0
+    timings["selection"] = max(0.0, time.perf_counter() - t - fuse.seconds)
     timings["fusion"] = fuse.seconds
 
     # 5. output
@@ -288,6 +291,7 @@ class _Fuser:
         self.load_unfiltered, self.map_fn = load_unfiltered, map_fn
         self.original: dict[int, np.ndarray] = {}
         self.seconds = 0.0
+        self._lock = threading.Lock()
 
     def depth(self, i: int) -> np.ndarray:
         if self.load_unfiltered is not None:
@@ -309,7 +313,8 @@ class _Fuser:
         if self.load_unfiltered is not None and v.fusion["frames_used"] <= 1:
             v.depth = filtered              # alone: the filter's noise reduction is all there is
         v.points3d = lift(v.frame.landmarks.points, v.depth, v.depth_K, v.color_K)
-        self.seconds += time.perf_counter() - t
+        with self._lock:        # two groups' views are fused at once (``_select``)
+            self.seconds += time.perf_counter() - t
 
 
 def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, model, settings: Settings,
@@ -359,9 +364,10 @@ def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, m
     front.frame.extra["selected"] = True
     front.depth = load_depth(front.frame.index)
     fuse(front)      # before the other groups' rigidity and ICP against it
-    for g in settings.groups:
-        if g.name == "front":
-            continue
+
+    def pick(g) -> View | None:
+        """The group's view: its candidates' rigidity against the front, the choice, its fusion
+        and ICP. Touches only the group's own candidates (and reads the front)."""
         cands = sorted((v for v in cands_of[g.name] if not v.frame.reasons), key=lambda v: -v.frame.sharpness)
         fits = []
         for v in cands:
@@ -396,15 +402,25 @@ def _select(frames: list[FrameInfo], views: dict[int, View], scheme: L.Scheme, m
         best = _sharpest(survivors, lambda v: g.distance(v.frame.extra["rigidity"]["yaw_deg"],
                                                          v.frame.extra["rigidity"]["pitch_deg"]), s.sharpness_tolerance)
         if best is None:
-            groups[g.name]["missing"] = ("no frame in its pose window" if groups[g.name]["in_window"] == 0 else
-                                         "no candidate passed screening, blur and rigidity checks")
-            continue
+            return None
         best.frame.extra["selected"] = True
         best.depth = load_depth(best.frame.index)
         fuse(best)
         if s.icp:
             best.icp["report"] = refine(front, best, scheme, s)
-        chosen[g.name] = best
+        return best
+
+    # the other groups are independent of each other once the front is fused: two at a time
+    # (their fusion's depth decode, k-d trees and filters release the GIL)
+    others = [g for g in settings.groups if g.name != "front"]
+    with ThreadPoolExecutor(max(1, min(2, len(others)))) as pool:
+        picked = list(pool.map(pick, others))
+    for g, best in zip(others, picked):
+        if best is None:
+            groups[g.name]["missing"] = ("no frame in its pose window" if groups[g.name]["in_window"] == 0 else
+                                         "no candidate passed screening, blur and rigidity checks")
+        else:
+            chosen[g.name] = best
     return chosen, groups
 
 
