@@ -93,6 +93,8 @@ def main() -> None:
                     sys.exit(f"{rule} failed in {tree} ({r.returncode}); log {out}.log")
                 m.setdefault((rule, name), []).append(r)
                 exits.setdefault((rule, name), []).append(ended - Path(f"{out}.log").stat().st_mtime)
+                if run > 1:         # only the first run's folders are kept (an ingest's is ~125 MB)
+                    subprocess.run(["rm", "-rf", str(out)], check=True)
                 print(f"run {run} {rule:<14} {name:<20} CPU {r.cpu_s:6.2f} s  wall {r.wall_s:6.2f} s  "
                       f"RSS {r.rss_mb:5.0f} MB  load {r.load:.1f}", flush=True)
     med = statistics.median
