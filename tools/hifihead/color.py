@@ -15,7 +15,7 @@ def srgb_encode(linear: np.ndarray) -> np.ndarray:
     """Linear [0, 1] -> sRGB-encoded [0, 1]; values outside are clipped."""
     x = np.asarray(np.clip(_float(linear), 0, 1))
     # in place, the linear toe last: the values of np.where(x <= 0.0031308, 12.92 x,
-    # 1.055 x^(1/2.4) - 0.055) without its temporaries (a 1024 x 1024 RGB map 69 -> 45 ms)
+    # 1.055 x^(1/2.4) - 0.055) without its temporaries (a 1024 x 1024 RGB map 61 -> 45 ms)
     out = np.power(x, 1 / 2.4, out=np.empty_like(x))
     out *= 1.055
     out -= 0.055
