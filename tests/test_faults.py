@@ -136,7 +136,7 @@ def test_every_writer_reports_a_write_fault(tmp_path, name):
     assert e.value.path == tmp_path / name
     assert os.strerror(errno.EFBIG) in e.value.problem, e.value
     if name.endswith(".exr"):
-        assert "OpenImageIO: " in e.value.problem and ".tmp" not in e.value.problem, e.value
+        assert "OpenEXR: " in e.value.problem and ".tmp" not in e.value.problem, e.value
     assert entries(tmp_path) == []
 
 
@@ -325,6 +325,23 @@ def test_exr_headers_carry_no_timestamp(tmp_path):
     names = {a.name for a in inp.spec().extra_attribs}
     inp.close()
     assert "DateTime" not in names and not names & {"Software", "HostComputer", "Artist"}, names
+
+
+@pytest.mark.parametrize("compression", ["none", "rle", "zips", "zip", "piz"])
+def test_exr_pixels_read_back_as_written(tmp_path, compression):
+    """OpenEXR writes (write_exr), OpenImageIO reads (read_exr): the same pixels, half
+    precision rounded as numpy rounds, channels in R, G, B, A order."""
+    depth = np.where(NOISE[:, :, 0] > 0.3, NOISE[:, :, 1], 0).astype(np.float32)
+    rgba = np.concatenate([NOISE, NOISE[:, :, :1] * 2], axis=2)
+    for name, data, half in (("y", depth, False), ("rgb", NOISE * 7e4, True), ("rgba", rgba, False)):
+        artefacts.write_exr(tmp_path / f"{name}.exr", data, half=half, compression=compression)
+        with np.errstate(over="ignore"):
+            want = data.astype(np.float16).astype(np.float32) if half else data
+        got = artefacts.read_exr(tmp_path / f"{name}.exr")
+        assert got.dtype == np.float32 and np.array_equal(got, want), name
+    assert np.isinf(got).sum() == 0 and np.isinf(artefacts.read_exr(tmp_path / "rgb.exr")).any()
+    with pytest.raises(ValueError, match="compression"):
+        artefacts.write_exr(tmp_path / "x.exr", depth, compression="dwaa")
 
 
 def test_zip_based_artefacts_are_byte_identical(tmp_path):

@@ -29,6 +29,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+import OpenEXR
 import OpenImageIO as oiio
 from plyfile import PlyData, PlyElement
 
@@ -379,41 +380,60 @@ def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> No
     write_bytes(path, buf.tobytes())
 
 
+# OpenEXR's lossless compressions by the names write_exr takes
+_EXR_COMPRESSION = {"none": OpenEXR.NO_COMPRESSION, "rle": OpenEXR.RLE_COMPRESSION, "zips": OpenEXR.ZIPS_COMPRESSION,
+                    "zip": OpenEXR.ZIP_COMPRESSION, "piz": OpenEXR.PIZ_COMPRESSION}
+
+
+def _exr_threads(pixels: int) -> int:
+    """OpenEXR's pool compresses a file's line blocks in parallel: for maps of 1024 px and more
+    on two threads (a 2048 px half RGB map: 355 -> 237 ms wall, +13 % CPU), for smaller ones
+    in the caller (a 640x480 depth map: 4.3 ms CPU, 8.0 on two threads)."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return 2 if pixels >= 1 << 20 and cores >= 2 else 0
+
+
 def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
               channels: tuple[str, ...] | None = None, compression: str = "zip", atomic: bool = True) -> None:
-    """Write a float map (H, W) or (H, W, C) as an EXR, atomically: ZIP-compressed, or with
-    another of OpenEXR's lossless ``compression`` ("rle", "none", ...). ``atomic=False``
-    writes in place, for files inside a folder that is itself written atomically
-    (``atomic_dir``): its rename publishes them all at once, and a temporary file and a
-    rename per file cost ~0.6 ms of CPU each (ingest writes 240 depth maps).
+    """Write a float map (H, W) or (H, W, C) as a scanline EXR, atomically: ZIP-compressed, or
+    with another of OpenEXR's lossless ``compression`` ("rle", "none", "zips", "piz").
+    ``atomic=False`` writes in place, for files inside a folder that is itself written
+    atomically (``atomic_dir``): its rename publishes them all at once, and a temporary file
+    and a rename per file cost ~0.6 ms of CPU each (ingest writes 240 depth maps).
 
-    Default channel names: Y for one channel, R,G,B(,A) for three or four.
+    Written by the OpenEXR library's own binding (read back by OpenImageIO, ``read_exr``): the
+    same pixels as OpenImageIO's writer at 20-50 % less CPU (a 640x480 depth map 8.9 -> 4.6
+    ms, a 2048 px half RGB map 506 -> 371 ms; scripts/bench_exr.py), and a header with no
+    time in it. Default channel names: Y for one channel, R,G,B(,A) for three or four.
     """
-    data = np.ascontiguousarray(data, dtype=np.float16 if half else np.float32)
-    h, w = data.shape[:2]
+    data = np.asarray(data)
+    if data.ndim not in (2, 3):
+        raise ValueError(f"an EXR holds (H, W) or (H, W, C) maps, not shape {data.shape}")
     c = 1 if data.ndim == 2 else data.shape[2]
     if channels is None:
         channels = {1: ("Y",), 3: ("R", "G", "B"), 4: ("R", "G", "B", "A")}.get(c) or tuple(f"C{i}" for i in range(c))
-    spec = oiio.ImageSpec(w, h, c, oiio.HALF if half else oiio.FLOAT)
-    spec.channelnames = channels
-    spec.attribute("compression", compression)
-    spec.attribute("DateTime", "")             # else OpenImageIO stamps capDate: reruns would differ
+    if len(channels) != c:
+        raise ValueError(f"{len(channels)} channel names for {c} channels")
+    if compression not in _EXR_COMPRESSION:
+        raise ValueError(f"EXR compression {compression!r}: one of {', '.join(_EXR_COMPRESSION)}")
+    dtype = np.float16 if half else np.float32
+    planes = data.reshape(data.shape[0], data.shape[1], c)
+    with np.errstate(over="ignore"):            # beyond half's range is inf, as any EXR writer makes it
+        pixels = {name: np.ascontiguousarray(planes[:, :, i], dtype) for i, name in enumerate(channels)}
+    header = {"compression": _EXR_COMPRESSION[compression], "type": OpenEXR.scanlineimage}
+    threads = _exr_threads(planes.shape[0] * planes.shape[1])
+    if OpenEXR.global_thread_count() != threads:
+        OpenEXR.set_global_thread_count(threads)
     with (atomic_file(path) if atomic else contextlib.nullcontext(Path(path))) as tmp:
-        out = oiio.ImageOutput.create(str(tmp))
-        if out is None:
-            raise OutputError(path, f"cannot write EXR: {oiio.geterror() or 'no EXR writer'}")
-        if not out.open(str(tmp), spec):
-            raise OutputError(path, f"cannot write EXR: {out.geterror() or oiio.geterror()}")
-        # OpenImageIO 3.2 writes a 2-D array's pixels scrambled; (H, W, C) writes them right
-        ok = out.write_image(data.reshape(h, w, c))
-        message = out.geterror()
-        ok = out.close() and ok
-        message = message or out.geterror() or oiio.geterror()
-        if not ok:
-            cause = _write_fault(tmp, data.nbytes)
-            message = message.replace(os.path.abspath(tmp), os.path.abspath(path)).strip()
+        try:
+            with OpenEXR.File(header, pixels) as exr:
+                exr.write(str(tmp))
+        except (RuntimeError, ValueError, OSError) as e:
+            # OpenEXR's message has the OS's words but no errno: take the OS's reason by trying
+            cause = _write_fault(tmp, planes.shape[0] * planes.shape[1] * c * np.dtype(dtype).itemsize)
+            message = str(e).replace(os.path.abspath(tmp), os.path.abspath(path)).replace(str(tmp), str(path)).strip()
             raise OutputError(path, f"cannot write EXR: {cause or 'write failed'}"
-                                    + (f" (OpenImageIO: {message})" if message else ""))
+                                    + (f" (OpenEXR: {message})" if message else "")) from None
 
 
 def _write_fault(path: Path, nbytes: int) -> str | None:
