@@ -127,9 +127,14 @@ class CaptureWriter:
         depth = np.asarray(depth_m, np.float32)
         if depth.ndim != 2 or depth.shape != (dK.height, dK.width):
             raise InputError(where, f"depth has shape {depth.shape}, expected ({dK.height}, {dK.width})")
-        depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
-        valid = depth > 0
-        if valid.any():
+        valid = (depth > 0) & (depth < np.inf)             # NaN fails both tests
+        depth = np.where(valid, depth, np.float32(0))
+        # the median of every 4th row and column: the manifest's typical depth and the units
+        # check need no more (the whole frame's took 1.6 ms of ingest's ~7 per frame)
+        grid = valid[::4, ::4]
+        if grid.any():
+            self._medians.append(float(np.median(depth[::4, ::4][grid])))
+        elif valid.any():                                  # a few valid pixels, none on the grid
             self._medians.append(float(np.median(depth[valid])))
         rel_depth = f"depth/{name}.exr"
         # RLE, not ZIP: the same pixels, 2.2x less CPU to write (the zeros of a phone's depth
