@@ -100,7 +100,14 @@ node_env() {
   echo "$want" > "$stamp"
 }
 
-setup() { system_packages; python_env; ict_facekit; node_env; }
+# 6. The project's own modules byte-compiled, as pip does for a regular install (an editable one
+#    leaves it to the first import, which a Python run with PYTHONDONTWRITEBYTECODE never does:
+#    each stage would compile its modules again, ~0.08 s); up-to-date files are skipped.
+bytecode() {
+  "$VENV/bin/python" -m compileall -q -j 0 "$ROOT/tools/hifihead" >/dev/null
+}
+
+setup() { system_packages; python_env; ict_facekit; node_env; bytecode; }
 
 case "${1:-}" in
   setup) setup ;;
