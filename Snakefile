@@ -36,3 +36,12 @@ rule all:
         # every capture's stage folders; the report reads them all, the export is the product
         expand(rules.report.output.report, capture=list(config["captures"])),
         expand(rules.export.output.export, capture=list(config["captures"])),
+
+
+# the run's end: no job left, so the job-rate limiter's last timer need not hold the exit
+onsuccess:
+    release_rate_limiter()
+
+
+onerror:
+    release_rate_limiter()

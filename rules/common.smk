@@ -112,3 +112,15 @@ def report_inputs(wildcards):
     if c in captures_with_truth():
         folders.append(rules.score_geometry.output.score)
     return [f.format(capture=c) for f in folders]
+
+
+def release_rate_limiter():
+    """Cancel the timer threads Snakemake's job-rate limiter leaves behind: each scheduling
+    round starts a one-second ``threading.Timer`` (--max-jobs-per-timespan, 100/1s by
+    default), and the interpreter waits for the last one before it exits, ~0.5 s after the
+    last job. Called by the onsuccess/onerror handlers, once no job is left to schedule."""
+    import threading
+
+    for t in threading.enumerate():
+        if isinstance(t, threading.Timer):
+            t.cancel()
