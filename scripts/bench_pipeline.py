@@ -28,7 +28,9 @@ total, the load average (1 min) at each stage's start, and a JSON record under R
 (complete-head, rig and hair beside regional-fit and refine-maps) run at once and Snakemake's
 own start-up and scheduling count: per run the wall, the CPU of the whole process tree and the load, medians printed, record
 ``RESULTS/bench_dag.json``; the wall of a dry run (Snakemake parsing the workflow and building
-the DAG, no job) is printed beside it.
+the DAG, no job) is printed beside it, and each job's start and end (its log file's birth and
+last write, from the command's spawn): Snakemake's own time before the first job and after the
+last.
 
 ``--compare BEFORE AFTER`` prints two such records side by side (markdown). Every mode runs the
 stages with ``PYTHONPATH=<this checkout>/tools``, so a worktree of another commit that shares the
@@ -145,13 +147,19 @@ def dag(a) -> None:
         shutil.rmtree(results / a.capture, ignore_errors=True)
         quiet = " > /dev/null 2>&1"     # Snakemake's job listing; its logs: logs/CAPTURE/*.log
         dry = measure_command(["bash", "-c", shlex.join([cmd[0], "-n", *cmd[1:]]) + quiet], cwd=REPO)
+        t0 = time.time()
         m = measure_command(["bash", "-c", shlex.join(cmd) + quiet], cwd=REPO)
         if m.returncode != 0 or dry.returncode != 0:
             sys.exit(f"snakemake failed ({m.returncode}): {' '.join(cmd)}")
+        jobs = job_timeline(REPO / "logs" / a.capture, t0)
         runs.append({"wall_s": m.wall_s, "cpu_s": m.cpu_s, "rss_mb": m.rss_mb, "load": m.load,
-                     "dry_run_wall_s": dry.wall_s})
+                     "dry_run_wall_s": dry.wall_s, "jobs": jobs})
+        first, last = min(v[0] for v in jobs.values()), max(v[1] for v in jobs.values())
         print(f"run {i + 1}/{a.runs}: {m.wall_s:.1f} s wall, {m.cpu_s:.1f} s CPU (load {m.load:.1f}); "
-              f"dry run {dry.wall_s:.1f} s", flush=True)
+              f"dry run {dry.wall_s:.1f} s; first job at {first:.2f} s, Snakemake's exit "
+              f"{m.wall_s - last:.2f} s after the last job's log", flush=True)
+        print("  " + ", ".join(f"{r} {b:.2f}-{e:.2f}" for r, (b, e) in sorted(jobs.items(), key=lambda kv: kv[1])),
+              flush=True)
         (results / "bench_dag.json").write_text(json.dumps({"capture": a.capture, "cores": a.cores,
                                                             "command": cmd, "runs": runs}, indent=1))
     med = statistics.median
@@ -160,6 +168,19 @@ def dag(a) -> None:
           f"peak RSS {max(r['rss_mb'] for r in runs):.0f} MB, load {min(r['load'] for r in runs):.1f}-"
           f"{max(r['load'] for r in runs):.1f}; dry run {med(r['dry_run_wall_s'] for r in runs):.1f} s wall")
     print(f"record: {results / 'bench_dag.json'}")
+
+
+def job_timeline(logs: Path, t0: float) -> dict[str, tuple[float, float]]:
+    """Per rule, the seconds from ``t0`` (the Snakemake command's spawn) to its job's log being
+    created and last written (the job's start and end as the files show them: GNU stat's
+    birth time, %W, and modification time)."""
+    out = {}
+    for rule in RULES:
+        log = logs / f"{rule}.log"
+        born, written = subprocess.run(["stat", "-c", "%.3W %.3Y", str(log)], capture_output=True, text=True,
+                                       check=True).stdout.split()
+        out[rule] = (round(float(born) - t0, 3), round(float(written) - t0, 3))
+    return out
 
 
 def _record(path: Path, capture: str, jobs: list[tuple[str, str]], runs: list[list[StageRun]]) -> None:
