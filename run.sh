@@ -104,6 +104,7 @@ node_env() {
 #    leaves it to the first import, which a Python run with PYTHONDONTWRITEBYTECODE never does:
 #    each stage would compile its modules again, ~0.08 s); up-to-date files are skipped.
 bytecode() {
+  [ -d "$ROOT/tools/hifihead" ] || return 0
   "$VENV/bin/python" -m compileall -q -j 0 "$ROOT/tools/hifihead" >/dev/null
 }
 
