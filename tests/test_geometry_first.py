@@ -125,6 +125,29 @@ def test_geometry_worker_gives_the_single_process_result(ict_model, ict_model_di
     assert idle._proc.exitcode == 0       # it saw the pipe close and ended (not terminated after a wait)
 
 
+def test_bad_input_found_by_the_geometry_process_is_the_stages_error(ict_model_dir, misaligned, tmp_path,
+                                                                      monkeypatch):
+    """An InputError raised in the geometry process reaches the stage as that error (its path
+    and problem), and nothing is written."""
+    from hifihead.errors import InputError
+    from hifihead.fitting import geometry_worker as GW
+    from hifihead.fitting import optimize as O
+
+    def broken(*args, **kwargs):
+        raise InputError(tmp_path / "views" / "up" / "depth.exr", "EXR pixel data is truncated or corrupt")
+
+    root, *_ = misaligned
+    s = _settings(iterations=20)
+    monkeypatch.setattr(GW, "make_refine", broken)      # the forked process runs the patched module
+    worker = GW.GeometryWorker(ict_model_dir, s)
+    monkeypatch.undo()                                  # the stage's own make_refine is the real one
+    with pytest.raises(InputError) as e:
+        O.run(root / "views", root / "init", tmp_path / "out", ict_model_dir, None, s, worker=worker)
+    assert e.value.path == tmp_path / "views" / "up" / "depth.exr"
+    assert e.value.problem == "EXR pixel data is truncated or corrupt"
+    assert not (tmp_path / "out").exists() and not worker._proc.is_alive()
+
+
 def test_geometry_first_aligns_every_view_and_fits_the_face(ict_model, ict_model_dir, misaligned, tmp_path):
     """From fit-init's independently perturbed poses, the default schedule puts every view's
     face within half a millimetre (the joint Adam loop of as many steps as the polish does

@@ -223,8 +223,8 @@ def _work(conn, stage_end, model_dir: Path, s: Settings) -> None:
             _geometry(conn, inputs, msg[2], msg[3], waited)
     except EOFError:               # the stage closed the pipe first (its inputs failed): nothing to do
         pass
-    except InputError as e:
-        conn.send(("error", "input", (None if e.path is None else str(e.path), e.problem)))
+    except InputError as e:         # picklable: the stage raises this very error
+        conn.send(("error", "input", e))
     except BaseException:      # noqa: BLE001 - everything goes back to the stage, which raises it
         conn.send(("error", "fault", traceback.format_exc()))
     finally:
@@ -283,7 +283,7 @@ class GeometryWorker:
         if msg[0] == "error":
             self.close()
             if msg[1] == "input":
-                raise InputError(None if msg[2][0] is None else Path(msg[2][0]), msg[2][1])
+                raise msg[2] from None
             raise RuntimeError(f"optimize's geometry process failed:\n{msg[2]}")
         if msg[0] != kind:
             raise RuntimeError(f"optimize's geometry process sent {msg[0]!r}, expected {kind!r}")
