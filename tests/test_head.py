@@ -247,3 +247,35 @@ def test_views_without_iris_points_get_a_default_iris(run_cli, ict_model, ict_mo
     assert r.exit_code == 0, r.output
     head = artefacts.read_json(out / "head.json", "hifihead.head/2")
     assert head["notes"] and head["iris"]["radius_mm"] == 6.0
+
+
+def test_the_seam_extension_solves_the_screened_laplace_equation():
+    """``textures.screened_extension`` (numpy conjugate gradients) against scipy's direct sparse
+    solve of the same system, on a grid mesh whose left column is fixed."""
+    from scipy import sparse
+    from scipy.sparse.linalg import spsolve
+
+    from hifihead.head.textures import screened_extension
+
+    n_side = 30
+    idx = np.arange(n_side * n_side).reshape(n_side, n_side)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
+    tris = np.concatenate([np.stack([a, b, c], 1), np.stack([b, d, c], 1)])
+    n = n_side * n_side + 5                                  # five vertices of no triangle
+    fixed = np.zeros(n, bool)
+    fixed[idx[:, 0]] = True
+    rng = np.random.default_rng(3)
+    values = np.zeros((n, 3))
+    values[fixed] = rng.normal(0, 1, (fixed.sum(), 3))
+    values[-5:] = 7.0
+    got = screened_extension(tris, fixed, values, 0.05)
+
+    e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
+    adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(float)
+    lap = (sparse.diags(np.asarray(adj.sum(1)).ravel()) - adj + 0.05 * sparse.eye(n)).tocsr()
+    free = np.setdiff1d(np.unique(tris), np.flatnonzero(fixed))
+    want = values.copy()
+    want[free] = spsolve(lap[free][:, free].tocsc(), -(lap[free][:, np.flatnonzero(fixed)] @ values[fixed]))
+    assert np.abs(got - want).max() < 1e-9 and np.array_equal(got[-5:], values[-5:])
+    assert np.array_equal(got[fixed], values[fixed]) and np.abs(got[idx[:, 1]]).max() > 0.01   # it spreads

@@ -40,7 +40,7 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.frames.pipeline", ("open3d", "torch")),       # select-frames: umeyama, not the ICP surface
     ("hifihead.texture.pipeline", ("open3d", "torch")),
     ("hifihead.head.pipeline", ("open3d", "torch")),
-    ("hifihead.head.texturing", ("open3d", "torch", "scipy.spatial", "scipy.ndimage")),   # head-textures: sparse only
+    ("hifihead.head.texturing", ("open3d", "torch", "scipy")),   # head-textures: numpy (its seam solve too)
     ("hifihead.fitting.optimize", ("numba", "open3d")),      # its visibility is render.zbuffer's
     ("hifihead.fitting.geometry_worker", ("torch", "open3d")),   # forked before torch's import
     ("hifihead.refine.infer", ("open3d", "torch")),          # CPU inference: refine/forward.py

@@ -16,10 +16,10 @@ from .. import artefacts
 from ..errors import InputError
 from ..model import package
 from ..parallel import one_blas_thread
-from . import accessories, complete, iris
+from . import HEAD_FORMAT, accessories, complete, iris
 from .model import load as load_head_model
 
-FORMAT = "hifihead.head/2"
+FORMAT = HEAD_FORMAT
 
 
 @dataclass

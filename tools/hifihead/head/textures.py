@@ -17,14 +17,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import sparse
-from scipy.sparse.linalg import spsolve
 
 from ..color import luminance, srgb_encode
 from ..model.package import MorphableModel
 from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy, uv_to_pixel
 from ..synth.parts import EyeParams, eye_pattern
-from .complete import graph_laplacian
 
 _RGB2LMS = np.array([[0.3811, 0.5783, 0.0402], [0.1967, 0.7244, 0.0782], [0.0241, 0.1288, 0.8444]])
 _LMS2LAB = np.diag([1 / np.sqrt(3), 1 / np.sqrt(6), 1 / np.sqrt(2)]) @ np.array([[1, 1, 1], [1, 1, -2], [1, -1, 0]])
@@ -197,6 +194,66 @@ def _vertex_colour(img: np.ndarray, model: MorphableModel, tile: int, tris: np.n
     return np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], np.nan)
 
 
+def screened_extension(triangles: np.ndarray, fixed: np.ndarray, values: np.ndarray, screening: float,
+                       tol: float = 1e-12) -> np.ndarray:
+    """``values`` (n, C) kept at the ``fixed`` (n,) bool vertices and, at the triangles' other
+    vertices, the solution of the screened Laplace equation (L + screening I) x = 0 (L the
+    uniform graph Laplacian of the triangles' edges) with the fixed values as boundary
+    conditions; vertices of no triangle keep their values. Conjugate gradients with the
+    diagonal as preconditioner, to a relative residual of ``tol`` per column: the system is
+    well conditioned (the screening bounds its smallest eigenvalue), ~150 steps for the head's
+    4,653 free seam-side vertices, and numpy alone (no scipy import in head-textures)."""
+    n = len(values)
+    t = np.asarray(triangles, np.int64)
+    e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]])
+    lo, hi = e.min(axis=1), e.max(axis=1)
+    key = np.unique(lo * n + hi)                                 # undirected edges, once each
+    a, b = np.concatenate([key // n, key % n]), np.concatenate([key % n, key // n])   # both directions
+    degree = np.bincount(a, minlength=n).astype(np.float64)
+    free = np.zeros(n, bool)
+    free[t.ravel()] = True
+    free &= ~np.asarray(fixed, bool)
+    out = np.array(values, np.float64, copy=True)
+    idx = np.flatnonzero(free)
+    if not len(idx):
+        return out
+    pos = np.full(n, -1)
+    pos[idx] = np.arange(len(idx))
+    m, k = len(idx), out.shape[1]
+
+    def flat(i: np.ndarray) -> np.ndarray:                       # entry (i, c) of a C-order (., k) array
+        return (i[:, None] * k + np.arange(k)).ravel()
+
+    inner = free[a] & free[b]                                    # free -> free: the system's off-diagonal
+    rows, srcs = flat(pos[a[inner]]), flat(pos[b[inner]])
+    to_fixed = free[a] & ~free[b]                                # free -> fixed: the right-hand side
+    rhs = np.bincount(flat(pos[a[to_fixed]]), out.ravel()[flat(b[to_fixed])], minlength=m * k).reshape(m, k)
+    diag = degree[idx] + screening
+
+    def apply(x):                                                # (L + screening I) restricted to the free
+        return diag[:, None] * x - np.bincount(rows, x.ravel()[srcs], minlength=m * k).reshape(m, k)
+
+    x = np.zeros_like(rhs)
+    r = rhs.copy()
+    z = r / diag[:, None]
+    p = z.copy()
+    rz = (r * z).sum(axis=0)
+    bound = tol * np.linalg.norm(rhs, axis=0)
+    for _ in range(10 * len(idx)):
+        if (np.linalg.norm(r, axis=0) <= bound).all():
+            break
+        q = apply(p)
+        pq = (p * q).sum(axis=0)
+        step = rz / np.where(pq > 0, pq, 1.0)                   # a converged column stays put
+        x += step * p
+        r -= step * q
+        z = r / diag[:, None]
+        rz, rz_old = (r * z).sum(axis=0), rz
+        p = z + (rz / np.where(rz_old > 0, rz_old, 1.0)) * p
+    out[idx] = x
+    return out
+
+
 def match_seam(model: MorphableModel, tables: dict[str, np.ndarray], tile0: np.ndarray, tile1: np.ndarray
                ) -> tuple[np.ndarray, dict[str, float]]:
     """Tile 1 corrected so every vertex with UVs in both tiles gets tile 0's colour from it."""
@@ -210,15 +267,9 @@ def match_seam(model: MorphableModel, tables: dict[str, np.ndarray], tile0: np.n
     c0 = _vertex_colour(tile0, model, 0, t0, n)
     c1 = _vertex_colour(tile1, model, 1, t1, n)
     seam = ~np.isnan(c0[:, 0]) & ~np.isnan(c1[:, 0])
-    verts1 = np.unique(model.triangles[t1])
-    free = np.setdiff1d(verts1, np.flatnonzero(seam))
-    lap = graph_laplacian(model.triangles[t1], n)
-    fixed = np.flatnonzero(seam)
-    a = (lap + SEAM_SCREENING * sparse.eye(n)).tocsr()
     delta = np.zeros((n, 3))
-    delta[fixed] = c0[fixed] - c1[fixed]
-    rhs = -(a[free][:, fixed] @ delta[fixed])
-    delta[free] = spsolve(a[free][:, free].tocsc(), rhs).reshape(len(free), 3)
+    delta[seam] = c0[seam] - c1[seam]
+    delta = screened_extension(model.triangles[t1], seam, delta, SEAM_SCREENING)
     tri_id, bary = tables["tile1_triangle"], tables["tile1_bary"]
     corr = bake_vertex_attribute(delta, model.triangles, tri_id, bary)
     out = np.clip(tile1 + corr, 0, 1).astype(np.float32)

@@ -22,9 +22,8 @@ from ..color import srgb_decode_8bit, srgb_encode
 from ..errors import InputError
 from ..model import package
 from ..parallel import one_blas_thread
-from . import textures
+from . import HEAD_FORMAT, textures
 from .model import load as load_head_model
-from .pipeline import FORMAT as HEAD_FORMAT
 from .templates import LASH_TILE
 
 FORMAT = "hifihead.head-textures/1"

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-from scipy import sparse
+
+if TYPE_CHECKING:   # scipy.sparse (~0.2 s) is imported where the adjacency is built: head-textures needs none
+    from scipy import sparse
 
 
 def mirror_map(vertices: np.ndarray, groups: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
@@ -32,6 +36,8 @@ def mirror_map(vertices: np.ndarray, groups: list[tuple[np.ndarray, np.ndarray]]
 
 def vertex_adjacency(triangles: np.ndarray, n_vertices: int) -> sparse.csr_matrix:
     """Symmetric (N, N) 0/1 adjacency matrix of the mesh's edges."""
+    from scipy import sparse
+
     e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
     e = np.concatenate([e, e[:, ::-1]])
     a = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n_vertices, n_vertices)).tocsr()

@@ -14,6 +14,7 @@ import numpy as np
 
 from .. import artefacts
 from ..errors import InputError
+from ..head import HEAD_FORMAT
 from ..model import package
 from . import arkit
 from .anatomy import SIDES, anatomy
@@ -22,7 +23,6 @@ from .evaluate import rig_metrics
 from .measures import sphere_fit
 
 FORMAT = "hifihead.rig/2"
-HEAD_FORMAT = "hifihead.head/2"
 # Chosen by scripts/eval_rig.py (docs/rig.md): see the numbers there.
 DEFAULT_METHOD = "additive"
 
