@@ -7,7 +7,9 @@ float32 RGB map (ZIP: fit-init, optimize, regional-fit's de-lit unwrap) and the 
 half RGB maps (ZIP: regional-fit, refine-maps, head-textures). Random smooth content with a
 zero background like a depth map's; the writers alternate, run by run, and the medians of
 wall and CPU time (this process's user + sys: both libraries run their threads in it) are
-printed. Every file is read back (OpenImageIO) and compared with the pixels written.
+printed. A third column is ``write_exr`` with the other choice of OpenEXR's thread pool
+(``artefacts._exr_threads``: two threads for maps of 2^19 values and more, none below; here
+the reverse). Every file is read back (OpenImageIO) and compared with the pixels written.
 """
 
 from __future__ import annotations
@@ -68,21 +70,33 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=15)
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    print(f"| map | OpenImageIO wall / CPU ms | OpenEXR wall / CPU ms |\n|---|---|---|")
+    rule = artefacts._exr_threads
+
+    def other_pool(path: Path, data: np.ndarray, half: bool, comp: str) -> None:
+        artefacts._exr_threads = lambda values: 0 if rule(values) else 2
+        try:
+            artefacts.write_exr(path, data, half=half, compression=comp)
+        finally:
+            artefacts._exr_threads = rule
+
+    print("| map | OpenImageIO wall / CPU ms | OpenEXR wall / CPU ms | OpenEXR, the other pool choice |\n"
+          "|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for name, (data, half, comp) in cases(rng).items():
-            a, b = Path(tmp) / "a.exr", Path(tmp) / "b.exr"
-            ra, rb = [], []
+            files = [Path(tmp) / f"{k}.exr" for k in "abc"]
+            writers = [lambda p: oiio_write(p, data, half, comp),
+                       lambda p: artefacts.write_exr(p, data, half=half, compression=comp),
+                       lambda p: other_pool(p, data, half, comp)]
+            records: list[list[tuple[float, float]]] = [[], [], []]
             for i in range(args.runs):
-                pair = [(ra, lambda: oiio_write(a, data, half, comp)),
-                        (rb, lambda: artefacts.write_exr(b, data, half=half, compression=comp))]
-                for rec, fn in (pair if i % 2 == 0 else pair[::-1]):
-                    rec.append(timed(fn))
+                order = range(3) if i % 2 == 0 else range(2, -1, -1)
+                for k in order:
+                    records[k].append(timed(lambda: writers[k](files[k])))
             want = data.astype(np.float16).astype(np.float32) if half else data
-            for p in (a, b):
+            for p in files:
                 assert np.array_equal(artefacts.read_exr(p), want), f"{p.name}: pixels differ ({name})"
-            med = [tuple(1e3 * statistics.median(x[k] for x in r) for k in (0, 1)) for r in (ra, rb)]
-            print(f"| {name} | {med[0][0]:.1f} / {med[0][1]:.1f} | {med[1][0]:.1f} / {med[1][1]:.1f} |")
+            med = [tuple(1e3 * statistics.median(x[j] for x in r) for j in (0, 1)) for r in records]
+            print(f"| {name} | " + " | ".join(f"{w:.1f} / {c:.1f}" for w, c in med) + " |")
 
 
 if __name__ == "__main__":

@@ -385,12 +385,13 @@ _EXR_COMPRESSION = {"none": OpenEXR.NO_COMPRESSION, "rle": OpenEXR.RLE_COMPRESSI
                     "zip": OpenEXR.ZIP_COMPRESSION, "piz": OpenEXR.PIZ_COMPRESSION}
 
 
-def _exr_threads(pixels: int) -> int:
-    """OpenEXR's pool compresses a file's line blocks in parallel: for maps of 1024 px and more
-    on two threads (a 2048 px half RGB map: 355 -> 237 ms wall, +13 % CPU), for smaller ones
-    in the caller (a 640x480 depth map: 4.3 ms CPU, 8.0 on two threads)."""
+def _exr_threads(values: int) -> int:
+    """OpenEXR's pool compresses a file's line blocks in parallel: maps of 2^19 values and more
+    (a 512 px RGB map and up) on two threads, for less wall at about the same CPU, smaller ones
+    in the caller (for a 640x480 depth map the pool's overhead outweighs its work;
+    ``scripts/bench_exr.py`` times both choices)."""
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    return 2 if pixels >= 1 << 20 and cores >= 2 else 0
+    return 2 if values >= 1 << 19 and cores >= 2 else 0
 
 
 def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
@@ -402,9 +403,9 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
     and a rename per file cost ~0.6 ms of CPU each (ingest writes 240 depth maps).
 
     Written by the OpenEXR library's own binding (read back by OpenImageIO, ``read_exr``): the
-    same pixels as OpenImageIO's writer at 20-50 % less CPU (a 640x480 depth map 8.9 -> 4.6
-    ms, a 2048 px half RGB map 506 -> 371 ms; scripts/bench_exr.py), and a header with no
-    time in it. Default channel names: Y for one channel, R,G,B(,A) for three or four.
+    same pixels as OpenImageIO's writer at 10-45 % less CPU and no more wall (a 640x480 depth
+    map 15.1 -> 8.2 ms of CPU, a 2048 px half RGB map 816 -> 634 ms; scripts/bench_exr.py),
+    and a header with no time in it. Default channel names: Y for one channel, R,G,B(,A) for three or four.
     """
     data = np.asarray(data)
     if data.ndim not in (2, 3):
@@ -421,7 +422,7 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
     with np.errstate(over="ignore"):            # beyond half's range is inf, as any EXR writer makes it
         pixels = {name: np.ascontiguousarray(planes[:, :, i], dtype) for i, name in enumerate(channels)}
     header = {"compression": _EXR_COMPRESSION[compression], "type": OpenEXR.scanlineimage}
-    threads = _exr_threads(planes.shape[0] * planes.shape[1])
+    threads = _exr_threads(planes.size)
     if OpenEXR.global_thread_count() != threads:
         OpenEXR.set_global_thread_count(threads)
     with (atomic_file(path) if atomic else contextlib.nullcontext(Path(path))) as tmp:
