@@ -405,7 +405,8 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
     Written by the OpenEXR library's own binding (read back by OpenImageIO, ``read_exr``): the
     same pixels as OpenImageIO's writer at 10-45 % less CPU and no more wall (a 640x480 depth
     map 15.1 -> 8.2 ms of CPU, a 2048 px half RGB map 816 -> 634 ms; scripts/bench_exr.py),
-    and a header with no time in it. Default channel names: Y for one channel, R,G,B(,A) for three or four.
+    and a header with no time in it. Default channel names: Y for one channel, R,G,B(,A) for
+    three or four.
     """
     data = np.asarray(data)
     if data.ndim not in (2, 3):
@@ -431,7 +432,7 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
                 exr.write(str(tmp))
         except (RuntimeError, ValueError, OSError) as e:
             # OpenEXR's message has the OS's words but no errno: take the OS's reason by trying
-            cause = _write_fault(tmp, planes.shape[0] * planes.shape[1] * c * np.dtype(dtype).itemsize)
+            cause = _write_fault(tmp, planes.size * np.dtype(dtype).itemsize)
             message = str(e).replace(os.path.abspath(tmp), os.path.abspath(path)).replace(str(tmp), str(path)).strip()
             raise OutputError(path, f"cannot write EXR: {cause or 'write failed'}"
                                     + (f" (OpenEXR: {message})" if message else "")) from None
@@ -439,7 +440,7 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
 
 def _write_fault(path: Path, nbytes: int) -> str | None:
     """The operating system's reason why ``nbytes`` more cannot be written to ``path``, found by
-    trying (OpenImageIO reports a failed write without errno); None if the write succeeds."""
+    trying (OpenEXR and numpy report a failed write without errno); None if the write succeeds."""
     try:
         with open(path, "ab") as f:
             f.write(bytes(min(nbytes + (1 << 16), 1 << 26)))
