@@ -137,8 +137,9 @@ class CaptureWriter:
         elif valid.any():                                  # a few valid pixels, none on the grid
             self._medians.append(float(np.median(depth[valid])))
         rel_depth = f"depth/{name}.exr"
-        # RLE, not ZIP: the same pixels, 2.2x less CPU to write (the zeros of a phone's depth
-        # compress as well; files ~1.5x ZIP's size) and faster to read
+        # RLE, not ZIP: the same pixels at a fraction of the CPU to write (2.2x less when
+        # OpenImageIO wrote them; the zeros of a phone's depth compress as well; files ~1.5x
+        # ZIP's size) and faster to read
         artefacts.write_exr(self._tmp / rel_depth, depth, compression="rle", atomic=False)
         entry: dict[str, Any] = {"index": i, "timestamp": float(timestamp), "color": rel_color,
                                  "depth": rel_depth, "depth_valid_fraction": round(float(valid.mean()), 4)}
