@@ -147,3 +147,22 @@ def test_settings_round_trip():
     from hifihead.frames.settings import Settings
     s = Settings.from_mapping({"fusion": {"frames": 3, "gate_m": 0.002}})
     assert s.fusion == f
+
+
+def test_nearest_points_are_the_k_d_trees_of_scipy():
+    # the ICP's nearest neighbours (hifihead.geometry.NearestPoints, OpenCV's exact k-d tree)
+    from scipy.spatial import cKDTree
+
+    from hifihead.geometry import NearestPoints
+
+    V, _ = _surface(90)
+    rng = np.random.default_rng(3)
+    q = V[rng.choice(len(V), 3000)] + rng.normal(0, 0.002, (3000, 3))
+    for bound in (np.inf, 0.003):
+        d, j = NearestPoints(V).query(q, distance_upper_bound=bound)
+        d0, j0 = cKDTree(V).query(q, distance_upper_bound=bound)
+        assert np.array_equal(j, j0) and np.array_equal(np.isinf(d), np.isinf(d0))
+        assert np.allclose(d[np.isfinite(d)], d0[np.isfinite(d0)], rtol=0, atol=1e-12)
+    assert 0 < np.isinf(d).sum() < len(q)                            # the bound was in force
+    d, j = NearestPoints(V).query(np.zeros((0, 3)))
+    assert d.shape == j.shape == (0,)

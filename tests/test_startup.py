@@ -71,6 +71,18 @@ def test_rig_stage_runs_without_open3d(request, tmp_path):
     assert "jsonschema" not in loaded, loaded
 
 
+def test_select_frames_icp_needs_no_scipy():
+    # its k-d tree is OpenCV's (hifihead.geometry.NearestPoints): scipy.spatial cost ~0.45 s
+    code = ("import numpy as np\nfrom hifihead.frames import rigid\n"
+            "g = np.stack(np.meshgrid(np.linspace(-0.05, 0.05, 30), np.linspace(-0.05, 0.05, 30)), -1).reshape(-1, 2)\n"
+            "dst = np.c_[g, 0.5 + 0.1 * (g ** 2).sum(1)]\n"
+            "n = np.tile([0.0, 0.0, 1.0], (len(dst), 1))\n"
+            "T, fit, rmse = rigid.icp_refine(dst[::7] + [0, 0, 0.001], dst, n, np.eye(4), 0.004)\n"
+            "assert fit > 0.9 and abs(T[2, 3] + 0.001) < 2e-4, (T, fit)")
+    loaded = _loaded_after(code)
+    assert "scipy" not in loaded, loaded
+
+
 def test_hair_shading_needs_no_torch():
     code = ("import numpy as np\nfrom hifihead.hair.estimate import irradiance\n"
             "irradiance(np.array([[0.0, 0.0, 1.0]]), np.eye(9, 3))")

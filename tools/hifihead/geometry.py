@@ -1,6 +1,7 @@
 """Mesh geometry shared by every stage: triangle and vertex normals; ray-triangle hits,
 point-triangle distances and the overlapping bounding balls that pick which pairs to test
-(plain numpy, row-wise over pairs; scipy's k-d tree for the balls, imported when used)."""
+(plain numpy, row-wise over pairs; scipy's k-d tree for the balls, imported when used), and
+nearest points by OpenCV's exact k-d tree."""
 
 from __future__ import annotations
 
@@ -93,6 +94,40 @@ def point_triangle_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray, c:
     edges = np.minimum(np.minimum(_segment_distance(p, a, b), _segment_distance(p, b, c)),
                        _segment_distance(p, c, a))
     return np.where(inside, plane, edges)
+
+
+class NearestPoints:
+    """Exact nearest neighbours among fixed 3D points (M, 3): OpenCV's single k-d tree (FLANN's
+    ``KDTreeSingleIndex``, exact at eps 0). The same partners as scipy's ``cKDTree`` without
+    scipy.spatial's import (~0.45 s here, for a stage whose ICP is its only use of it); the
+    tree holds float32 coordinates (sub-micron at arm's length), the distances returned are
+    recomputed in float64."""
+
+    def __init__(self, points: np.ndarray):
+        import cv2
+
+        self.points = np.asarray(points, np.float64)
+        if not len(self.points):
+            raise ValueError("NearestPoints needs at least one point")
+        # float32 about the points' centre: the coordinates' rounding (nm at a face's size) only
+        # matters to near-exact ties
+        self._origin = self.points.mean(axis=0)
+        # algorithm 4: FLANN_INDEX_KDTREE_SINGLE
+        self._index = cv2.flann_Index(np.ascontiguousarray(self.points - self._origin, np.float32),
+                                      {"algorithm": 4, "leaf_max_size": 10})
+
+    def query(self, queries: np.ndarray, distance_upper_bound: float = np.inf) -> tuple[np.ndarray, np.ndarray]:
+        """Distance (Q,) to and index (Q,) int64 of each query point's (Q, 3) nearest point; as
+        ``cKDTree.query``: distance inf and index M (one past the last) where the nearest is
+        not closer than ``distance_upper_bound``."""
+        q = np.asarray(queries, np.float64)
+        if not len(q):
+            return np.zeros(0), np.zeros(0, np.int64)
+        j = self._index.knnSearch(np.ascontiguousarray(q - self._origin, np.float32), 1,
+                                  params={"eps": 0.0})[0][:, 0].astype(np.int64)
+        d = np.linalg.norm(q - self.points[j], axis=1)
+        far = ~(d < distance_upper_bound)
+        return np.where(far, np.inf, d), np.where(far, len(self.points), j)
 
 
 def overlapping_balls(centres_a: np.ndarray, radii_a: np.ndarray, centres_b: np.ndarray,

@@ -1,5 +1,5 @@
 """Rigid motion between two 3D point sets: Umeyama / Arun least squares inside RANSAC, and a
-point-to-plane ICP refinement on depth point clouds (numpy + a scipy k-d tree)."""
+point-to-plane ICP refinement on depth point clouds (numpy + OpenCV's exact k-d tree)."""
 
 from __future__ import annotations
 
@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import NearestPoints
 from ..register import rigid as register_rigid
 
 
@@ -87,12 +88,10 @@ def icp_refine(src_points: np.ndarray, dst_points: np.ndarray, dst_normals: np.n
     ``max_distance`` to ``max_distance``; each step solves the linearised point-to-plane
     least squares (6 unknowns). Returns T, the fitness (share of src points with a partner
     within ``max_distance``) and their RMS point-to-plane distance."""
-    from scipy.spatial import cKDTree
-
     src = np.asarray(src_points, np.float64)
     dst = np.asarray(dst_points, np.float64)
     nrm = np.asarray(dst_normals, np.float64)
-    tree = cKDTree(dst)
+    tree = NearestPoints(dst)
     T = np.asarray(init, np.float64).copy()
     gates = np.geomspace(3 * max_distance, max_distance, max(2, iterations // 2))
     gates = np.concatenate([gates, np.full(iterations - len(gates), max_distance)])
