@@ -18,13 +18,14 @@ from conftest import REPO
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
 HEAVY = ("torch", "open3d", "mediapipe", "numba", "scipy", "sklearn", "pandas", "matplotlib", "dash", "jsonschema",
          "scipy.spatial", "scipy.ndimage")         # ~0.1-0.2 s each beside scipy.sparse
+IMAGE_IO = ("cv2", "OpenImageIO", "OpenEXR")      # ~0.15 s together: only where images are read or written
 STAGES = ("ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps", "complete_head",
           "rig", "hair", "head_textures", "export")
 
 
 def _loaded_after(code: str) -> list[str]:
-    """The HEAVY libraries in sys.modules after running ``code`` in a fresh interpreter."""
-    probe = f"import sys, json\n{code}\nprint(json.dumps([h for h in {HEAVY!r} if h in sys.modules]))"
+    """The HEAVY and IMAGE_IO libraries in sys.modules after running ``code`` in a fresh interpreter."""
+    probe = f"import sys, json\n{code}\nprint(json.dumps([h for h in {HEAVY + IMAGE_IO!r} if h in sys.modules]))"
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(TOOLS), os.environ.get("PYTHONPATH", "")]))
     p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, env=env, timeout=120)
     assert p.returncode == 0, p.stderr
@@ -33,7 +34,8 @@ def _loaded_after(code: str) -> list[str]:
 
 def test_stage_modules_import_no_heavy_library():
     # the stage modules are click wrappers: --help and argument errors cost no heavy import
-    assert _loaded_after("\n".join(f"import hifihead.stages.{s}" for s in STAGES)) == []
+    loaded = _loaded_after("\n".join(f"import hifihead.stages.{s}" for s in STAGES))
+    assert [m for m in loaded if m not in IMAGE_IO] == []      # ingest's --format choices load its readers
 
 
 @pytest.mark.parametrize("module, absent", [
@@ -46,6 +48,7 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.refine.infer", ("open3d", "torch")),          # CPU inference: refine/forward.py
     ("hifihead.refine.package", ("torch",)),                 # the weights are npz arrays
     ("hifihead.devices", ("torch",)),
+    ("hifihead.export.write", ("cv2", "OpenImageIO", "OpenEXR", "scipy")),   # JSON, PLY and bytes
 ])
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
     loaded = _loaded_after(f"import {module}")

@@ -27,10 +27,7 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
-import OpenEXR
-import OpenImageIO as oiio
 from plyfile import PlyData, PlyElement
 
 from .errors import InputError, Interrupted, OutputError, interrupts_deferred
@@ -328,9 +325,14 @@ def read_json(path: str | Path, format_name: str | None = None) -> dict[str, Any
 
 
 # --- images ---------------------------------------------------------------------------------
+# OpenCV, OpenEXR and OpenImageIO are imported by the functions that use them: a stage that
+# only moves JSON and PLY files (export) skips their ~0.15 s
+
 
 def read_image(path: str | Path) -> np.ndarray:
     """Read a PNG/JPEG as RGB uint8 (H, W, 3), or 16-bit/greyscale as stored (H, W)."""
+    import cv2
+
     path = Path(path)
     img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
@@ -344,6 +346,8 @@ def read_image(path: str | Path) -> np.ndarray:
 
 def decode_image(data: bytes, source: str | Path) -> np.ndarray:
     """Decode encoded image bytes (JPEG/PNG) to RGB uint8; ``source`` names it in errors."""
+    import cv2
+
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(source, "cannot be decoded as an image")
@@ -368,6 +372,8 @@ def encoded_image_size(data: bytes, source: str | Path) -> tuple[int, int]:
 
 def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> None:
     """Write an RGB(A) or greyscale uint8/uint16 image as PNG or JPEG (by suffix), atomically."""
+    import cv2
+
     path = Path(path)
     if img.ndim == 3 and img.shape[2] == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
@@ -380,9 +386,9 @@ def write_image(path: str | Path, img: np.ndarray, jpeg_quality: int = 95) -> No
     write_bytes(path, buf.tobytes())
 
 
-# OpenEXR's lossless compressions by the names write_exr takes
-_EXR_COMPRESSION = {"none": OpenEXR.NO_COMPRESSION, "rle": OpenEXR.RLE_COMPRESSION, "zips": OpenEXR.ZIPS_COMPRESSION,
-                    "zip": OpenEXR.ZIP_COMPRESSION, "piz": OpenEXR.PIZ_COMPRESSION}
+# OpenEXR's lossless compressions by the names write_exr takes (OpenEXR's constant names)
+_EXR_COMPRESSION = {"none": "NO_COMPRESSION", "rle": "RLE_COMPRESSION", "zips": "ZIPS_COMPRESSION",
+                    "zip": "ZIP_COMPRESSION", "piz": "PIZ_COMPRESSION"}
 
 
 def _exr_threads(values: int) -> int:
@@ -422,7 +428,9 @@ def write_exr(path: str | Path, data: np.ndarray, half: bool = False,
     planes = data.reshape(data.shape[0], data.shape[1], c)
     with np.errstate(over="ignore"):            # beyond half's range is inf, as any EXR writer makes it
         pixels = {name: np.ascontiguousarray(planes[:, :, i], dtype) for i, name in enumerate(channels)}
-    header = {"compression": _EXR_COMPRESSION[compression], "type": OpenEXR.scanlineimage}
+    import OpenEXR
+
+    header = {"compression": getattr(OpenEXR, _EXR_COMPRESSION[compression]), "type": OpenEXR.scanlineimage}
     threads = _exr_threads(planes.size)
     if OpenEXR.global_thread_count() != threads:
         OpenEXR.set_global_thread_count(threads)
@@ -453,6 +461,8 @@ def _write_fault(path: Path, nbytes: int) -> str | None:
 
 def exr_shape(path: str | Path) -> tuple[int, int, int]:
     """(height, width, channels) of an EXR from its header (no pixels read)."""
+    import OpenImageIO as oiio
+
     path = Path(path)
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
@@ -468,6 +478,8 @@ def read_exr(path: str | Path, rows: tuple[int, int] | None = None) -> np.ndarra
     """Read an EXR as float32: (H, W) for one channel, else (H, W, C). ``rows`` (r0, r1): only
     those scanlines are decoded (a scanline file decodes block by block: RLE one line a block),
     the others are 0."""
+    import OpenImageIO as oiio
+
     path = Path(path)
     inp = oiio.ImageInput.open(str(path))
     if inp is None:

@@ -84,7 +84,7 @@ def _check_out_first(cmd: click.Command) -> click.Command:
         _stamp_start()
         out = kwargs.get("out")
         if out is not None:
-            from .artefacts import check_output_place   # artefacts imports numpy, cv2, OpenImageIO
+            from .artefacts import check_output_place   # artefacts imports numpy
             check_output_place(out, folder=True)
         try:
             return run(*args, **kwargs)
