@@ -104,8 +104,10 @@ def test_open3d_comes_without_its_ml_package():
     # hifihead.o3d holds back open3d.ml (scikit-learn + pandas: half of open3d's import)
     loaded = _loaded_after("from hifihead.render import raycast\nfrom hifihead.register import surface")
     assert "open3d" in loaded and "sklearn" not in loaded and "pandas" not in loaded, loaded
-    # ... and leaves the real package importable afterwards
-    assert "sklearn" in _loaded_after("from hifihead.o3d import o3d\nimport open3d.ml\nassert open3d.ml.datasets")
+    # ... and leaves the real package to a later import, which needs scikit-learn and pandas
+    # (./run.sh installs Open3D without them: requirements-nodeps.txt)
+    _loaded_after("from hifihead.o3d import o3d\ntry:\n    import open3d.ml\n    assert open3d.ml.datasets\n"
+                  "except ModuleNotFoundError as e:\n    assert e.name.split('.')[0] in ('sklearn', 'pandas'), e")
 
 
 def test_open3d_comes_without_its_plotly_viewer():

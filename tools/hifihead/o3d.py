@@ -6,7 +6,8 @@ paid by every stage that casts rays or queries closest points (optimize's depth 
 rig, hair). No stage uses ``open3d.ml``, so a placeholder stands in for it while Open3D
 initialises and is removed afterwards: a later ``import open3d.ml`` loads the real package.
 Likewise ``open3d.visualization.draw_plotly`` (Dash, Plotly, Werkzeug: another ~20 % of the
-import): its two functions load the real module when called.
+import): its two functions load the real module when called. (``./run.sh`` installs Open3D
+without those packages, requirements-nodeps.txt; a plain ``pip install`` brings them.)
 """
 
 from __future__ import annotations
