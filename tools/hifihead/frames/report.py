@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,10 @@ def write(out: Path, cap: Capture, model_dir: Path, model, scheme: L.Scheme, set
     out = Path(out)
     found = [g.name for g in settings.groups if g.name in chosen]
     missing = [g.name for g in settings.groups if g.name not in chosen]
-    with artefacts.atomic_dir(out) as tmp:
+    with artefacts.atomic_dir(out) as tmp, ThreadPoolExecutor(1) as pool:
+        # the contact sheet (four decodes, a resize, a PNG encode: OpenCV, outside the GIL)
+        # beside the views' files
+        sheet = pool.submit(_contact_sheet, tmp / "contact_sheet.png", cap, chosen, settings, scheme)
         entries = []
         for g in found:
             v = chosen[g]
@@ -137,7 +141,7 @@ def write(out: Path, cap: Capture, model_dir: Path, model, scheme: L.Scheme, set
             "landmark_scheme": scheme.name, "views": entries,
         }
         artefacts.write_json(tmp / "views.json", views_json, VIEWS_FORMAT)
-        _contact_sheet(tmp / "contact_sheet.png", cap, chosen, settings, scheme)
+        sheet.result()
         timings["output"] = time.perf_counter() - t
         timings["total"] = time.perf_counter() - t_start
         counts = reason_counts(frames)
