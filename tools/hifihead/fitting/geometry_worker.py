@@ -271,7 +271,7 @@ class GeometryWorker:
             return
         fields = {f.name: getattr(inputs, f.name) for f in dataclasses.fields(inputs) if f.name != "model"}
         # the geometry reads the views' depth, masks and landmarks: their colour (3/4 of the
-        # 11 MB, ~0.2 s through the pipe before the worker can start) stays here
+        # 11 MB the pipe would carry) stays here
         fields["views"] = [dataclasses.replace(v, rgb=None, srgb=None) for v in inputs.views]
         self._conn.send(("inputs", fields, dq, Path(views_dir)))   # the basis the worker loads itself
         self._started = True
