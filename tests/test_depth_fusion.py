@@ -166,3 +166,41 @@ def test_nearest_points_are_the_k_d_trees_of_scipy():
     assert 0 < np.isinf(d).sum() < len(q)                            # the bound was in force
     d, j = NearestPoints(V).query(np.zeros((0, 3)))
     assert d.shape == j.shape == (0,)
+
+
+def test_within_a_distance_is_the_closest_points_verdict():
+    # Surface.within (depth_surface.crop_near's test) decides by the nearest corner where that
+    # settles it: the same verdicts as the closest-point query, also with degenerate triangles
+    # (Open3D returns a point and a segment, ignores a segment written [a, a, b]) and a vertex
+    # no triangle uses
+    from hifihead.register.surface import Surface
+
+    V, T = _surface(60)
+    extra = np.array([[0.0, 0.0, 0.40], [0.0, 0.0, 0.47], [0.02, 0.0, 0.38], [-0.02, 0.0, 0.38], [-0.03, 0.0, 0.37]])
+    n = len(V)
+    V = np.vstack([V, extra])                                            # n: used by no triangle
+    T = np.vstack([T, [[n + 1, n + 1, 0], [n + 2, n + 2, n + 2], [n + 3, n + 3, n + 4]]])
+    rng = np.random.default_rng(5)
+    q = V[rng.choice(n, 20000)] + rng.normal(0, 0.012, (20000, 3))
+    q = np.vstack([q, extra + 1e-4, extra + 0.003])
+    s = Surface(V, T)
+    for d in (0.002, 0.01, 0.02):
+        got = s.within(q, d)
+        assert np.array_equal(got, s.closest(q).distance <= d)
+        assert 0 < got.sum() < len(q)
+    assert s.within(np.zeros((0, 3)), 0.01).shape == (0,)
+
+
+def test_vertex_normals_sum_the_corners_as_add_at_did():
+    # geometry.vertex_normals accumulates by bincount: the values np.add.at's loop gave
+    from hifihead.geometry import vertex_normals
+
+    V, T = _surface(50)
+    T = np.random.default_rng(2).permutation(T)
+    n = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
+    acc = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(acc, T[:, k], n)
+    want = acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-30)
+    assert np.array_equal(vertex_normals(V, T), want)
+    assert np.array_equal(vertex_normals(np.vstack([V, [[1.0, 1.0, 1.0]]]), T)[-1], np.zeros(3))

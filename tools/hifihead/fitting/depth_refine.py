@@ -137,7 +137,7 @@ def refine(model: package.MorphableModel, views_dir: Path, views: list[dict], po
     k = len(identity)
     region, rtris = submesh(model.triangles, np.asarray(model.vertex_sets[SF.FACE_REGION]), model.n_vertices)
     mu = np.asarray(model.mean, np.float64)[region]
-    basis = model.identity[:k][:, region]
+    basis = np.ascontiguousarray(model.identity[:k][:, region])     # C order (see surface_fit.fit)
     start = np.asarray(identity, np.float64)
     sigma = np.full(k, s.sigma_mm * 1e-3)
     if expressions is not None:         # fitted with the identity, so that it does not absorb them

@@ -73,7 +73,7 @@ def crop_near(points: np.ndarray, triangles: np.ndarray | None, surface: Surface
     hi = surface.vertices.max(axis=0) + max_distance
     keep = np.all((points >= lo) & (points <= hi), axis=1)     # cheap box test first
     if keep.any():
-        keep[keep] = surface.closest(points[keep]).distance <= max_distance
+        keep[keep] = surface.within(points[keep], max_distance)
     if triangles is None:
         return points[keep], None
     idx, tris = submesh(triangles, keep, len(points))

@@ -178,7 +178,9 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     the all-sample iterations only (none with ``outer_bound``: those fits have no stop test to
     save iterations by).
     """
-    B = np.asarray(basis, np.float64)
+    # C order: a basis indexed by region vertices (model.identity[:k][:, region]) comes out
+    # vertex-major, and each step's tensordot would copy it (~25 MB) to make it so
+    B = np.ascontiguousarray(basis, np.float64)
     Bf = np.ascontiguousarray(B.transpose(1, 2, 0)).reshape(-1, B.shape[0])   # (3n, K), row 3v + d
     nv = B.shape[1]
     mu = np.asarray(mean, np.float64)

@@ -32,7 +32,8 @@ class Surface:
     """A triangle mesh prepared for closest-point queries.
 
     vertices: (N, 3) float, triangles: (F, 3) int. Degenerate (zero-area) triangles are kept
-    in the index space but never returned as closest (Open3D ignores them).
+    in the index space; Open3D returns some of them as closest (a point, a segment) and
+    ignores others.
     """
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, boundary_edge: np.ndarray | None = None):
@@ -46,6 +47,7 @@ class Surface:
                                   o3d.core.Tensor(self.triangles.astype(np.uint32)))
         # (F, 3): edge k opposite corner k; pass it in when the topology repeats (a moving mesh)
         self.boundary_edge = boundary_edge_mask(self.triangles) if boundary_edge is None else boundary_edge
+        self._corner_search = None               # ``within``'s nearest-corner index, built on first use
 
     def closest(self, points: np.ndarray) -> Closest:
         """Closest surface point of each query point (M, 3)."""
@@ -63,6 +65,43 @@ class Surface:
         on_edge = bary < eps
         on_boundary = (on_edge & self.boundary_edge[tri]).any(axis=1)
         return Closest(closest, np.linalg.norm(points - closest, axis=1), tri, bary, normal, on_boundary)
+
+    def within(self, points: np.ndarray, distance: float) -> np.ndarray:
+        """(M,) bool: the point (M, 3) lies within ``distance`` of the surface, as
+        ``closest(points).distance <= distance`` says, mostly without its query. Every point of
+        a triangle is within its circumradius (at most the longest edge / sqrt 3) of a corner,
+        and a corner of a proper triangle lies on the surface, so the distance to the nearest
+        corner decides all points but those whose nearest corner is just beyond the distance
+        (~3-7 % of a depth map cropped to a face at 2 cm; the query took 2/3 of the time)."""
+        points = np.asarray(points, np.float64)
+        if not len(points):
+            return np.zeros(0, bool)
+        if self._corner_search is None:          # once per surface: a stage crops several views by one
+            corners, proper, reach = self._corners()
+            nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(corners - self.offset, np.float32)))
+            nns.knn_index()
+            self._corner_search = corners, proper, reach, nns
+        corners, proper, reach, nns = self._corner_search
+        nearest = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(points - self.offset, np.float32)), 1)[0].numpy()[:, 0]
+        d = np.linalg.norm(points - corners[nearest], axis=1)
+        inside = (d <= distance) & proper[nearest]
+        unsure = ~inside & (d <= distance + reach)
+        if unsure.any():
+            inside[unsure] = self.closest(points[unsure]).distance <= distance
+        return inside
+
+    def _corners(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The triangles' corners (C, 3); whether each is a corner of a proper triangle (C,)
+        bool (Open3D returns some degenerate triangles and ignores others: slivers count as
+        degenerate); and a bound on any surface point's distance to its triangle's nearest
+        corner, with 1e-9 relative slack for the float64 arithmetic."""
+        e = self.vertices[self.triangles[:, [1, 2, 0]]] - self.vertices[self.triangles]     # (F, 3, 3)
+        sq = np.einsum("fkd,fkd->fk", e, e).max(axis=1)                                   # longest edge^2
+        area2 = np.linalg.norm(np.cross(e[:, 0], -e[:, 2]), axis=1)                       # 2 x area
+        ids, inverse = np.unique(self.triangles, return_inverse=True)
+        proper = np.zeros(len(ids), bool)
+        proper[inverse.reshape(-1, 3)[area2 > 1e-6 * sq]] = True
+        return self.vertices[ids], proper, float(np.sqrt(sq.max()) / np.sqrt(3.0)) * (1 + 1e-9)
 
 
 def boundary_edge_mask(triangles: np.ndarray) -> np.ndarray:
