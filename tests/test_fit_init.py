@@ -152,6 +152,10 @@ def test_albedo_pca_reconstructs_a_map_in_the_span(tmp_path):
     # a map in the span, seen on 60% of the texels: ridge regression finds its coefficients
     c_gt = np.array([1.0, -0.5, 0.3, 0.8])
     target = pkg.albedo(c_gt)
+    want = pkg.mean.astype(np.float32)                  # the map is the float32 sum, mode by mode
+    for k, ck in enumerate(c_gt.astype(np.float32)):
+        want = want + ck * pkg.basis[k].astype(np.float32)
+    assert target.dtype == np.float32 and np.array_equal(target, want)
     valid = rng.uniform(size=(64, 64)) < 0.6
     c_fit = T.fit_albedo(target, valid, pkg.mean, pkg.basis, reg=1e-6)
     np.testing.assert_allclose(c_fit, c_gt, atol=0.01)
