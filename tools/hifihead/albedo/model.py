@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from .. import artefacts
+from ..arrays import float32
 from ..errors import InputError
 
 FORMAT = "hifihead.albedo-model/1"
@@ -49,14 +50,11 @@ class AlbedoModel:
         if coeffs is not None and len(coeffs):
             c = np.asarray(coeffs, np.float32)
             # one mode at a time: converting the whole float16 basis (K x 512^2 x 3) to float32
-            # first cost ~1 s, mostly page faults of the temporary, for a 3 MB result; a float16
-            # mode cast by OpenCV's SIMD loop (exact, as numpy's) makes the sum ~6x faster
+            # first cost ~1 s, mostly page faults of the temporary, for a 3 MB result; each mode
+            # cast by ``arrays.float32`` makes the sum ~6x faster than numpy's cast in the product
             tmp = np.empty_like(out)
             for k in range(len(c)):
-                mode = self.basis[k]
-                if mode.dtype == np.float16:
-                    mode = cv2.multiply(np.asarray(mode), 1.0, dtype=cv2.CV_32F)
-                np.multiply(mode, c[k], out=tmp)
+                np.multiply(float32(self.basis[k]), c[k], out=tmp)
                 out += tmp
         return out
 

@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 
 from .. import artefacts
+from ..arrays import float32
 from ..color import srgb_encode_8bit
 
 FORMAT = "hifihead.optimize/1"
@@ -18,7 +19,7 @@ def resample_albedo(alb, n: int, resolution: int) -> tuple[np.ndarray, np.ndarra
     """An AlbedoModel's mean (3, r, r) and first n modes (n, 3, r, r) at ``resolution``
     (area-averaged; the optimisation samples the map bilinearly at about a texel per pixel)."""
     def rs(m):
-        m = np.asarray(m, np.float32)
+        m = float32(m)
         if m.shape[0] != resolution:
             m = cv2.resize(m, (resolution, resolution), interpolation=cv2.INTER_AREA)
         return m.transpose(2, 0, 1)

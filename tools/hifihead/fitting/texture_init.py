@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..arrays import float32
 from ..capture.camera import Intrinsics
 from ..render.uv import bake_vertex_attribute, nearest_inside_approx, uv_rasterize_numpy
 from ..render.zbuffer import perspective_depth
@@ -211,7 +212,7 @@ def fit_albedo(target: np.ndarray, valid: np.ndarray, mean: np.ndarray, basis: n
     s = slice(None, None, stride)
     v = valid[s, s]
     K = basis.shape[0]
-    B = np.asarray(basis[:, s, s], np.float32)[:, v].reshape(K, -1)      # (K, M*3)
+    B = float32(basis[:, s, s][:, v]).reshape(K, -1)                     # (K, M*3), gathered as stored
     r = (np.asarray(target, np.float32)[s, s][v] - np.asarray(mean, np.float32)[s, s][v]).reshape(-1)
     # sigma relative to the texel density used: a map's worth of evidence does not change with stride
     scale = float(stride * stride) / sigma**2

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..arrays import float32
 from .regions import OUTSIDE
 
 W_TV = 1e-4
@@ -249,8 +250,6 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | Non
     (``feather_borders`` with sigma ``feather``, a fraction of the tile; 0 = the bases' output as it is).
     With the fit's target ``albedo_lo`` and ``weight``, the albedo gets the per-region smooth
     residual (``residual_correction``)."""
-    import cv2
-
     h = bases.hi
     albedo = np.zeros((h * h, 3), np.float32)
     normal = np.zeros((h * h, 3), np.float32)
@@ -267,7 +266,7 @@ def synthesize(bases, coeffs: dict[str, np.ndarray], albedo_lo: np.ndarray | Non
         # was (torch's rounding differs in 8 % of the values by one float16 step: docs/benchmarks.md)
         for a in range(0, len(x), rows_per_chunk):
             b = min(a + rows_per_chunk, len(x))
-            m = cv2.multiply(np.asarray(bases.basis[k][start + a:start + b]), 1.0, dtype=cv2.CV_32F)
+            m = float32(bases.basis[k][start + a:start + b])
             x[a:b] += (m @ c).astype(np.float16)
         albedo[ih] = x[:3 * len(ih)].reshape(-1, 3)
         normal[ih] = x[3 * len(ih):].reshape(-1, 3)
