@@ -86,6 +86,16 @@ def test_select_frames_icp_needs_no_scipy():
     assert "scipy" not in loaded, loaded
 
 
+def test_complete_head_mouth_sets_need_no_scipy_spatial():
+    # the tongue's gums by OpenCV's k-d tree: complete-head loads scipy.sparse, not scipy.spatial
+    code = ("import numpy as np, types\nfrom hifihead.head import accessories as A\n"
+            "m = types.SimpleNamespace(mean=np.random.default_rng(0).normal(0, 0.01, (50, 3)).astype(np.float32),\n"
+            "                          vertex_sets={'teeth': np.arange(20), 'gums_tongue': np.arange(20, 50)})\n"
+            "s = A.mouth_sets(m, np.ones(50))\n"
+            "assert len(s['lower']) == 50 and 0 < len(s['tongue']) <= 30, s")
+    assert "scipy.spatial" not in _loaded_after(code)
+
+
 def test_hair_shading_needs_no_torch():
     code = ("import numpy as np\nfrom hifihead.hair.estimate import irradiance\n"
             "irradiance(np.array([[0.0, 0.0, 1.0]]), np.eye(9, 3))")

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..geometry import NearestPoints
 from ..model.package import MorphableModel
 from ..render.zbuffer import rasterize
 
@@ -243,9 +244,8 @@ def mouth_sets(model: MorphableModel, weight: np.ndarray) -> dict[str, np.ndarra
     lower_teeth = model.mean[teeth[weight[teeth] > 0.5]].astype(np.float64)
     gums = np.asarray(model.vertex_sets["gums_tongue"])
     gums = gums[weight[gums] > 0.5]
-    from scipy.spatial import cKDTree      # here: head-textures imports this module and needs no k-d tree
-
-    d, _ = cKDTree(lower_teeth).query(model.mean[gums].astype(np.float64))
+    # OpenCV's exact k-d tree (cKDTree's partners): complete-head then imports no scipy.spatial
+    d, _ = NearestPoints(lower_teeth).query(model.mean[gums].astype(np.float64))
     return {"upper": np.sort(idx[weight[idx] <= 0.5]), "lower": np.sort(lower),
             "tongue": np.sort(gums[d > TONGUE_MIN_MM * 1e-3])}
 
