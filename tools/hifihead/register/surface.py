@@ -68,11 +68,12 @@ class Surface:
 
     def within(self, points: np.ndarray, distance: float) -> np.ndarray:
         """(M,) bool: the point (M, 3) lies within ``distance`` of the surface, as
-        ``closest(points).distance <= distance`` says, mostly without its query. Every point of
-        a triangle is within its circumradius (at most the longest edge / sqrt 3) of a corner,
-        and a corner of a proper triangle lies on the surface, so the distance to the nearest
-        corner decides all points but those whose nearest corner is just beyond the distance
-        (~3-7 % of a depth map cropped to a face at 2 cm; the query took 2/3 of the time)."""
+        ``closest(points).distance <= distance`` says (to the query's float32 rounding, nm),
+        mostly without its query. Every point of a triangle is within its circumradius (at most
+        the longest edge / sqrt 3) of a corner, and a corner of a proper triangle lies on the
+        surface, so the distance to the nearest corner decides all points but those whose
+        nearest corner is just beyond the distance (~3-7 % of a depth map cropped to a face at
+        2 cm; the query took 2/3 of the time)."""
         points = np.asarray(points, np.float64)
         if not len(points):
             return np.zeros(0, bool)
