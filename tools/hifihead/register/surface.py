@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..geometry import triangle_normals
+from ..geometry import NearestPoints, triangle_normals
 from ..o3d import o3d   # open3d without open3d.ml (hifihead/o3d.py)
 
 
@@ -79,12 +79,9 @@ class Surface:
             return np.zeros(0, bool)
         if self._corner_search is None:          # once per surface: a stage crops several views by one
             corners, proper, reach = self._corners()
-            nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(np.ascontiguousarray(corners - self.offset, np.float32)))
-            nns.knn_index()
-            self._corner_search = corners, proper, reach, nns
-        corners, proper, reach, nns = self._corner_search
-        nearest = nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(points - self.offset, np.float32)), 1)[0].numpy()[:, 0]
-        d = np.linalg.norm(points - corners[nearest], axis=1)
+            self._corner_search = NearestPoints(corners), proper, reach
+        corners, proper, reach = self._corner_search
+        d, nearest = corners.query(points)
         inside = (d <= distance) & proper[nearest]
         unsure = ~inside & (d <= distance + reach)
         if unsure.any():
