@@ -21,21 +21,13 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals (N, 3); isolated vertices get (0, 0, 0)."""
     v = np.asarray(vertices, np.float64)
     t = np.asarray(triangles, np.int64)
-    n = _cross_columns(v, t)                                          # length = 2 * area
+    a, b, c = (v.T[:, t[:, k]] for k in range(3))                     # (3, F): Cols of each corner
+    n = _cross(_sub(b, a), _sub(c, a))                                # length = 2 * area
     # the corners' sums in np.add.at's order (corner 0 of every triangle, then 1, then 2) by
     # one bincount per axis: the same values, ~3x faster on a depth map's mesh
     corners = t.T.ravel()
-    acc = np.stack([np.bincount(corners, np.tile(c, 3), minlength=len(v)) for c in n], axis=1)
+    acc = np.stack([np.bincount(corners, np.tile(axis, 3), minlength=len(v)) for axis in n], axis=1)
     return acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-30)
-
-
-def _cross_columns(v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(e1 x e2) of each triangle (F,) by coordinate columns (x, y, z), e1 = v1 - v0 and
-    e2 = v2 - v0: np.cross's arithmetic, without its (F, 3) row layout."""
-    vt = v.T
-    a = vt[:, t[:, 0]]
-    e1, e2 = vt[:, t[:, 1]] - a, vt[:, t[:, 2]] - a
-    return (e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0])
 
 
 # The pair functions work on coordinate columns (tuples of three (M,) arrays): several times
