@@ -35,7 +35,7 @@ def _loaded_after(code: str) -> list[str]:
 def test_stage_modules_import_no_heavy_library():
     # the stage modules are click wrappers: --help and argument errors cost no heavy import
     loaded = _loaded_after("\n".join(f"import hifihead.stages.{s}" for s in STAGES))
-    assert [m for m in loaded if m not in IMAGE_IO] == []      # ingest's --format choices load its readers
+    assert loaded == []                         # ingest's --format choices are names, its readers load on use
 
 
 @pytest.mark.parametrize("module, absent", [
@@ -49,6 +49,7 @@ def test_stage_modules_import_no_heavy_library():
     ("hifihead.refine.package", ("torch",)),                 # the weights are npz arrays
     ("hifihead.devices", ("torch",)),
     ("hifihead.export.write", ("cv2", "OpenImageIO", "OpenEXR", "scipy")),   # JSON, PLY and bytes
+    ("hifihead.capture.record3d", ("cv2",)),                 # an .r3d's JPEGs are copied, not decoded
 ])
 def test_stage_libraries_skip_what_they_do_not_use(module, absent):
     loaded = _loaded_after(f"import {module}")

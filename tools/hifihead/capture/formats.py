@@ -8,13 +8,23 @@ capture folder through ``folder.CaptureWriter`` and returns the manifest path).
 
 from __future__ import annotations
 
+from importlib import import_module
 from pathlib import Path
 
 from ..errors import InputError
-from . import hifi3dface, portrait, record3d, rgbd_folder
 
-READERS = {m.NAME: m for m in (record3d, portrait, hifi3dface, rgbd_folder)}
-NAMES = tuple(READERS)
+# format name -> reader module, in detection order; imported when asked for (the portrait
+# reader alone loads pillow_heif and OpenCV: ~60 ms an .r3d's ingest need not pay)
+MODULES = {"record3d": "record3d", "portrait": "portrait", "hifi3dface-folder": "hifi3dface",
+           "rgbd-folder": "rgbd_folder"}
+NAMES = tuple(MODULES)
+
+
+def reader(name: str):
+    """The reader module of format ``name`` (one of ``NAMES``)."""
+    module = import_module(f".{MODULES[name]}", __package__)
+    assert module.NAME == name, (module.NAME, name)
+    return module
 
 
 def detect(paths: list[Path]) -> str:
@@ -22,8 +32,8 @@ def detect(paths: list[Path]) -> str:
     for p in paths:
         if not p.exists():
             raise InputError(p, "no such file or folder")
-    for name, reader in READERS.items():
-        if reader.detect(paths):
+    for name in NAMES:
+        if reader(name).detect(paths):
             return name
     what = paths[0] if len(paths) == 1 else f"{paths[0]} (and {len(paths) - 1} more)"
     raise InputError(what, "unknown capture format (expected a Record3D .r3d, iPhone portrait photos "
@@ -34,4 +44,4 @@ def ingest(paths: list[Path], out: Path, fmt: str = "auto", rotation_to_upright:
     """Convert ``paths`` (format ``fmt`` or detected) into the capture folder ``out``."""
     paths = [Path(p) for p in paths]
     name = detect(paths) if fmt == "auto" else fmt
-    return READERS[name].convert(paths, Path(out), rotation_to_upright)
+    return reader(name).convert(paths, Path(out), rotation_to_upright)

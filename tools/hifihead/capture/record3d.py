@@ -26,7 +26,6 @@ from contextlib import closing
 from pathlib import Path
 from typing import Any
 
-import cv2
 import lzfse
 import numpy as np
 
@@ -268,6 +267,8 @@ def _entry(name: str) -> zipfile.ZipInfo:
 
 
 def _encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    import cv2          # the writer's (tests, the simulator); reading an .r3d needs no OpenCV
+
     ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
