@@ -101,9 +101,10 @@ def point_triangle_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray, c:
 class NearestPoints:
     """Exact nearest neighbours among fixed 3D points (M, 3): OpenCV's single k-d tree (FLANN's
     ``KDTreeSingleIndex``, exact at eps 0). The same partners as scipy's ``cKDTree`` (but for
-    ties closer than float32 resolves) without scipy.spatial's import (~0.45 s here, for a stage whose ICP is its only use of it); the
-    tree holds float32 coordinates (sub-micron at arm's length), the distances returned are
-    recomputed in float64."""
+    ties closer than float32 resolves) without scipy.spatial's import (~0.45 s alone, 0.11-0.16
+    s after scipy.sparse): select-frames' ICP, complete-head's mouth sets, ``Surface.within``.
+    The tree holds float32 coordinates (sub-micron at arm's length), the distances returned
+    are recomputed in float64."""
 
     def __init__(self, points: np.ndarray):
         import cv2
