@@ -3,6 +3,7 @@
     python scripts/bench_pipeline.py [--runs 3] [--capture demo] [--results results/bench]
     python scripts/bench_pipeline.py --imports [--runs 5]
     python scripts/bench_pipeline.py --dag [--runs 3] [--cores 2]
+    python scripts/bench_pipeline.py --dag --configfile extra.yaml --capture NAME   (another capture)
 
 The models (models/ict, albedo, texture, refine, head, hair) must exist: they are built once
 and not timed. The stage commands are Snakemake's own (a dry run of the per-capture rules with
@@ -31,6 +32,10 @@ own start-up and scheduling count: per run the wall, the CPU of the whole proces
 the DAG, no job) is printed beside it, and each job's start and end (its log file's birth and
 last write, from the command's spawn): Snakemake's own time before the first job and after the
 last.
+
+``--configfile FILE`` is handed to every Snakemake call (merged over config.yaml): a file that
+adds a capture under ``captures:`` (its source and, optionally, its ``model``) times that capture
+with ``--capture`` naming it, e.g. one of the fitting evaluation's simulated captures.
 
 ``--compare BEFORE AFTER`` prints two such records side by side (markdown). Every mode runs the
 stages with ``PYTHONPATH=<this checkout>/tools``, so a worktree of another commit that shares the
@@ -75,10 +80,16 @@ class StageRun:
     load: float
 
 
-def stage_commands(capture: str, results: Path) -> list[tuple[str, str]]:
+def config_args(results: Path, configfile: Path | None) -> list[str]:
+    """Snakemake's configuration arguments: the extra config file, if any, and the results folder."""
+    extra = ["--configfile", str(configfile.resolve())] if configfile else []
+    return [*extra, "--config", f"results={results}"]
+
+
+def stage_commands(capture: str, results: Path, configfile: Path | None = None) -> list[tuple[str, str]]:
     """(rule, shell command) of the capture's per-capture jobs, from Snakemake's dry run."""
     target = f"{results}/{capture}/export"
-    cmd = ["snakemake", "-n", "-p", "--cores", "2", "--config", f"results={results}",
+    cmd = ["snakemake", "-n", "-p", "--cores", "2", *config_args(results, configfile),
            "--allowed-rules", *RULES, "--", target]
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True)
     if p.returncode != 0:
@@ -107,7 +118,7 @@ def run_stage(rule: str, command: str) -> StageRun:
 def pipeline(a) -> None:
     results = a.results.resolve()
     shutil.rmtree(results / a.capture, ignore_errors=True)    # else the dry run skips what exists
-    jobs = stage_commands(a.capture, results)
+    jobs = stage_commands(a.capture, results, a.configfile)
     (REPO / "logs" / a.capture).mkdir(parents=True, exist_ok=True)   # the rules' log: folders
     runs: list[list[StageRun]] = []
     for i in range(a.runs):
@@ -139,7 +150,7 @@ def pipeline(a) -> None:
 def dag(a) -> None:
     results = a.results.resolve()
     target = f"{results}/{a.capture}/export"
-    cmd = ["snakemake", "--cores", str(a.cores), "--quiet", "all", "--config", f"results={results}",
+    cmd = ["snakemake", "--cores", str(a.cores), "--quiet", "all", *config_args(results, a.configfile),
            "--allowed-rules", *RULES, "--", target]
     (REPO / "logs" / a.capture).mkdir(parents=True, exist_ok=True)
     runs = []
@@ -256,6 +267,7 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--capture", default="demo")
     ap.add_argument("--results", type=Path, default=REPO / "results/bench")
+    ap.add_argument("--configfile", type=Path, help="a config file merged over config.yaml (e.g. adding the capture)")
     ap.add_argument("--imports", action="store_true", help="time each stage module's import instead")
     ap.add_argument("--dag", action="store_true", help="time 'snakemake --cores N' on the capture instead")
     ap.add_argument("--cores", type=int, default=2, help="--cores of the --dag run")
