@@ -31,7 +31,9 @@ own start-up and scheduling count: per run the wall, the CPU of the whole proces
 ``RESULTS/bench_dag.json``; the wall of a dry run (Snakemake parsing the workflow and building
 the DAG, no job) is printed beside it, and each job's start and end (its log file's birth and
 last write, from the command's spawn): Snakemake's own time before the first job and after the
-last.
+last. Before each run the machine's reference workload (``benchlib.machine_reference``: a fixed
+single-threaded computation's CPU seconds) is timed and recorded: this machine's speed changes
+by ~30 % within minutes, CPU seconds included, which the load average does not show.
 
 ``--configfile FILE`` is handed to every Snakemake call (merged over config.yaml): a file that
 adds a capture under ``captures:`` (its source and, optionally, its ``model``) times that capture
@@ -62,7 +64,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
-from benchlib import measure_command  # noqa: E402
+from benchlib import machine_reference, measure_command  # noqa: E402
 
 # the per-capture rules in a DAG order (everything downstream of the models)
 RULES = ["ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps",
@@ -158,15 +160,17 @@ def dag(a) -> None:
         shutil.rmtree(results / a.capture, ignore_errors=True)
         quiet = " > /dev/null 2>&1"     # Snakemake's job listing; its logs: logs/CAPTURE/*.log
         dry = measure_command(["bash", "-c", shlex.join([cmd[0], "-n", *cmd[1:]]) + quiet], cwd=REPO)
+        ref = machine_reference()
         t0 = time.time()
         m = measure_command(["bash", "-c", shlex.join(cmd) + quiet], cwd=REPO)
         if m.returncode != 0 or dry.returncode != 0:
             sys.exit(f"snakemake failed ({m.returncode}): {' '.join(cmd)}")
         jobs = job_timeline(REPO / "logs" / a.capture, t0)
         runs.append({"wall_s": m.wall_s, "cpu_s": m.cpu_s, "rss_mb": m.rss_mb, "load": m.load,
-                     "dry_run_wall_s": dry.wall_s, "jobs": jobs})
+                     "dry_run_wall_s": dry.wall_s, "reference_s": ref, "jobs": jobs})
         first, last = min(v[0] for v in jobs.values()), max(v[1] for v in jobs.values())
-        print(f"run {i + 1}/{a.runs}: {m.wall_s:.1f} s wall, {m.cpu_s:.1f} s CPU (load {m.load:.1f}); "
+        print(f"run {i + 1}/{a.runs}: {m.wall_s:.1f} s wall, {m.cpu_s:.1f} s CPU (load {m.load:.1f}, "
+              f"machine reference {ref:.3f} s); "
               f"dry run {dry.wall_s:.1f} s; first job at {first:.2f} s, Snakemake's exit "
               f"{m.wall_s - last:.2f} s after the last job's log", flush=True)
         print("  " + ", ".join(f"{r} {b:.2f}-{e:.2f}" for r, (b, e) in sorted(jobs.items(), key=lambda kv: kv[1])),
@@ -177,7 +181,8 @@ def dag(a) -> None:
     print(f"\n`{' '.join(cmd[:3])} ...` on '{a.capture}' (the per-capture DAG, models built), medians of "
           f"{a.runs}: {med(r['wall_s'] for r in runs):.1f} s wall, {med(r['cpu_s'] for r in runs):.1f} s CPU, "
           f"peak RSS {max(r['rss_mb'] for r in runs):.0f} MB, load {min(r['load'] for r in runs):.1f}-"
-          f"{max(r['load'] for r in runs):.1f}; dry run {med(r['dry_run_wall_s'] for r in runs):.1f} s wall")
+          f"{max(r['load'] for r in runs):.1f}; dry run {med(r['dry_run_wall_s'] for r in runs):.1f} s wall; "
+          f"machine reference {min(r['reference_s'] for r in runs):.3f}-{max(r['reference_s'] for r in runs):.3f} s")
     print(f"record: {results / 'bench_dag.json'}")
 
 

@@ -74,6 +74,38 @@ def measure_command(cmd: list[str], cwd: Path | None = None) -> Measured:
     return Measured(wall, ru.ru_utime + ru.ru_stime, startup, ru.ru_maxrss / 1024, p.returncode, load)
 
 
+# A fixed single-threaded workload of the kinds the stages run (BLAS products, a sort, array
+# arithmetic, interpreted Python), timed in a fresh interpreter: the machine's speed at that
+# moment, so that runs made minutes apart can be told apart by more than the load average
+# (this machine's speed changes by ~30 % within minutes, in CPU seconds too).
+_REFERENCE = """
+import time
+import numpy as np
+rng = np.random.default_rng(0)
+a, x = rng.random((300, 300)), rng.random(2_000_000)
+def work():
+    for _ in range(100):
+        a @ a
+    np.sort(x)
+    np.sqrt(x * x + 1.0).sum()
+    sum(i * i for i in range(1_000_000))
+times = []
+for _ in range(3):
+    t = time.process_time()
+    work()
+    times.append(time.process_time() - t)
+print(sorted(times)[1])
+"""
+
+
+def machine_reference() -> float:
+    """CPU seconds of the reference workload (median of 3 in one fresh process, BLAS on one
+    thread): smaller is a faster moment of the machine."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    p = subprocess.run([sys.executable, "-c", _REFERENCE], capture_output=True, text=True, env=env, check=True)
+    return float(p.stdout.strip())
+
+
 def summary(title: str, runs: list[Run]) -> None:
     """Print medians (headline), best and all runs, and the median run's stage breakdown."""
     walls = [r.wall_s for r in runs]

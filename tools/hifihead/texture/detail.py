@@ -59,7 +59,8 @@ def transfer(albedo: np.ndarray, delit: np.ndarray, covered: np.ndarray, labels:
     index into ``names``): G2(a) + fine (a - G1(a)) + k (G1(a) - G2(a)) + c (G1(d) - G2(d)),
     G1 / G2 Gaussians of sigma band[0] / band[1] x H, k the region's ``keep`` share of the fit's
     own band. fine = 1 keeps the fit's finer detail, 0 drops it. Off the charts the fit is
-    unchanged. Returns (H, H, 3) float32 linear."""
+    kept as it is (clipped to [0, 1]; not through the sRGB round trip, whose last bit depends on
+    the CPU's power function). Returns (H, H, 3) float32 linear."""
     h = albedo.shape[0]
     a = srgb_encode(np.clip(albedo, 0, 1)).astype(np.float32)
     d = srgb_encode(np.clip(cv2.resize(np.ascontiguousarray(delit, np.float32), (h, h), interpolation=cv2.INTER_LINEAR),
@@ -71,8 +72,8 @@ def transfer(albedo: np.ndarray, delit: np.ndarray, covered: np.ndarray, labels:
     c = (share * gain_map(labels, names, gains))[..., None]
     k = gain_map(labels, names, keep)[..., None]
     out = a2 + fine * (a - a1) + k * (a1 - a2) + c * (cv2.GaussianBlur(d, (0, 0), s1) - cv2.GaussianBlur(d, (0, 0), s2))
-    out = np.where((labels != OUTSIDE)[..., None], out, a)
-    return srgb_decode(np.clip(out, 0, 1)).astype(np.float32)
+    charts = (labels != OUTSIDE)[..., None]
+    return np.where(charts, srgb_decode(np.clip(out, 0, 1)), np.clip(albedo, 0, 1)).astype(np.float32)
 
 
 def smooth_normals(normal: np.ndarray, sigma: float = NORMAL_SIGMA) -> np.ndarray:
