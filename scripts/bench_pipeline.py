@@ -22,7 +22,8 @@ fresh process. Per stage and run:
 - peak RSS: ru_maxrss of that process tree (its largest process), MB.
 
 Medians over the runs are printed per stage, with the sum of the medians and the median
-total, the load average (1 min) at each stage's start, and a JSON record under RESULTS.
+total, the load average (1 min) at each stage's start, the machine's reference time around each
+run (see ``--dag``), and a JSON record under RESULTS.
 
 ``--dag`` instead times the DAG as users run it: ``snakemake --cores 2`` on the capture's export
 (the per-capture rules only), from an empty ``RESULTS/CAPTURE`` each run, so independent jobs
@@ -31,9 +32,10 @@ own start-up and scheduling count: per run the wall, the CPU of the whole proces
 ``RESULTS/bench_dag.json``; the wall of a dry run (Snakemake parsing the workflow and building
 the DAG, no job) is printed beside it, and each job's start and end (its log file's birth and
 last write, from the command's spawn): Snakemake's own time before the first job and after the
-last. Before each run the machine's reference workload (``benchlib.machine_reference``: a fixed
-single-threaded computation's CPU seconds) is timed and recorded: this machine's speed changes
-by ~30 % within minutes, CPU seconds included, which the load average does not show.
+last. Before and after each run the machine's reference workload (``benchlib.machine_reference``:
+a fixed single-threaded computation's CPU seconds) is timed, their mean printed and recorded:
+this machine's speed changes by ~30 % within minutes, CPU seconds included, which the load
+average does not show.
 
 ``--configfile FILE`` is handed to every Snakemake call (merged over config.yaml): a file that
 adds a capture under ``captures:`` (its source and, optionally, its ``model``) times that capture
@@ -123,13 +125,16 @@ def pipeline(a) -> None:
     jobs = stage_commands(a.capture, results, a.configfile)
     (REPO / "logs" / a.capture).mkdir(parents=True, exist_ok=True)   # the rules' log: folders
     runs: list[list[StageRun]] = []
+    references: list[float] = []
     for i in range(a.runs):
         shutil.rmtree(results / a.capture, ignore_errors=True)
+        before = machine_reference()
         t = time.perf_counter()
         runs.append([run_stage(rule, cmd) for rule, cmd in jobs])
+        references.append((before + machine_reference()) / 2)      # before and after: the run's moment
         print(f"run {i + 1}/{a.runs}: {time.perf_counter() - t:.1f} s wall, "
-              f"{sum(s.cpu_s for s in runs[-1]):.1f} s CPU", flush=True)
-        _record(results / "bench_pipeline.json", a.capture, jobs, runs)     # kept if a later run fails
+              f"{sum(s.cpu_s for s in runs[-1]):.1f} s CPU (machine reference {references[-1]:.3f} s)", flush=True)
+        _record(results / "bench_pipeline.json", a.capture, jobs, runs, references)   # kept if a later run fails
 
     med = statistics.median
     print(f"\nper-capture DAG of '{a.capture}', medians of {a.runs} runs "
@@ -163,6 +168,7 @@ def dag(a) -> None:
         ref = machine_reference()
         t0 = time.time()
         m = measure_command(["bash", "-c", shlex.join(cmd) + quiet], cwd=REPO)
+        ref = (ref + machine_reference()) / 2          # before and after: the run's moment
         if m.returncode != 0 or dry.returncode != 0:
             sys.exit(f"snakemake failed ({m.returncode}): {' '.join(cmd)}")
         jobs = job_timeline(REPO / "logs" / a.capture, t0)
@@ -199,9 +205,11 @@ def job_timeline(logs: Path, t0: float) -> dict[str, tuple[float, float]]:
     return out
 
 
-def _record(path: Path, capture: str, jobs: list[tuple[str, str]], runs: list[list[StageRun]]) -> None:
+def _record(path: Path, capture: str, jobs: list[tuple[str, str]], runs: list[list[StageRun]],
+            references: list[float]) -> None:
     path.write_text(json.dumps({"capture": capture, "cores": os.cpu_count(), "commands": dict(jobs),
-                                "runs": [[asdict(s) for s in r] for r in runs]}, indent=1))
+                                "runs": [[asdict(s) for s in r] for r in runs], "reference_s": references},
+                               indent=1))
 
 
 STAGE_MODULES = ["ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps",
