@@ -129,16 +129,20 @@ def test_open3d_comes_without_its_plotly_viewer():
     assert "open3d" in loaded and "dash" not in loaded, loaded
 
 
-def test_mediapipe_comes_without_matplotlib():
-    # hifihead.mp holds back matplotlib (MediaPipe's drawing utilities import pyplot); the
-    # segmentation and face mesh work, and the real matplotlib stays importable
+def test_mediapipe_comes_with_only_the_solutions_used():
+    # hifihead.mp holds back the Tasks API and the solutions no stage uses (matplotlib with the
+    # drawing utilities); the segmentation and face mesh work, and the real modules stay importable
     code = ("import numpy as np\nfrom hifihead.mp import mp\n"
             "s = mp.solutions.selfie_segmentation.SelfieSegmentation(model_selection=0)\n"
             "assert s.process(np.zeros((64, 64, 3), np.uint8)).segmentation_mask.shape == (64, 64)\n"
-            "f = mp.solutions.face_mesh.FaceMesh(static_image_mode=True)\nf.process(np.zeros((64, 64, 3), np.uint8))")
+            "f = mp.solutions.face_mesh.FaceMesh(static_image_mode=True)\nf.process(np.zeros((64, 64, 3), np.uint8))\n"
+            "assert not hasattr(mp, 'tasks') and not hasattr(mp.solutions, 'pose')\n"
+            "assert not [m for m in sys.modules if m.startswith(('mediapipe.tasks', 'mediapipe.python.solutions.pose'))]")
     loaded = _loaded_after(code)
     assert "mediapipe" in loaded and "matplotlib" not in loaded, loaded
     assert "matplotlib" in _loaded_after("from hifihead.mp import mp\nimport matplotlib.pyplot as plt\nassert plt.figure")
+    _loaded_after("from hifihead.mp import mp\nimport mediapipe.tasks.python.vision as vision\nassert vision.FaceLandmarker\n"
+                  "from mediapipe.python.solutions import pose\nassert mp.solutions.pose.Pose")
 
 
 def test_the_snakefiles_helpers_import_no_numpy():
