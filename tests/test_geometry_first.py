@@ -92,6 +92,19 @@ def test_sparse_normal_equations_match_the_dense_jacobian():
     assert np.allclose(A2, A_) and np.allclose(b2, b_)
 
 
+def test_the_stop_tests_prediction_is_the_linearised_residual():
+    rng = np.random.default_rng(1)
+    n, k, m, p = 30, 5, 300, 6
+    Bf = rng.normal(size=(3 * n, k))
+    S = SF._normal_rows(rng.integers(0, n, (m, 3)), rng.dirichlet([1, 1, 1], m), rng.normal(size=(m, 3)), n)
+    P, r, d = rng.normal(size=(m, p)), rng.normal(size=m), rng.normal(size=k + p)
+    J = np.hstack([S.toarray() @ Bf, P])
+    assert np.isclose(SF._predicted_mm(S, P, Bf, d, r), 1e3 * np.abs(r - J @ d).mean())
+    # the least-squares step of exact residuals predicts their end: 0
+    d_exact = rng.normal(size=k + p)
+    assert SF._predicted_mm(S, P, Bf, d_exact, J @ d_exact) < 1e-9
+
+
 @pytest.fixture(scope="module")
 def misaligned(ict_model, tmp_path_factory):
     """The optimize scene, whose fit-init poses are each perturbed by 1 deg / 2 mm."""

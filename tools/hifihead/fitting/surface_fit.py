@@ -152,6 +152,13 @@ def _closest_over_groups(surfaces: list[Surface | None], D: np.ndarray, Y: np.nd
     return tuple(best)
 
 
+def _predicted_mm(S: sparse.csr_matrix, P: np.ndarray, Bf: np.ndarray, d: np.ndarray, r: np.ndarray) -> float:
+    """The mean |data -> model residual| (mm) the step ``d`` gives the pairs (S, P, r) of
+    ``fit`` by the linearisation (the same pairs; new closest points move it further down)."""
+    k = Bf.shape[1]
+    return 1e3 * float(np.abs(r - (S @ (Bf @ d[:k]) + P @ d[k:])).mean()) if len(r) else float("nan")
+
+
 def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Target, transform: np.ndarray,
         coefficients: np.ndarray, *, iterations: int = 30, sigma_m: float | np.ndarray = 0.0005,
         prior: np.ndarray | None = None, max_distance: float = 0.01, l1_delta_m: float = 1e-4,
@@ -170,7 +177,9 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
     module docstring); outer_bound: (n,) bool region vertices where the target is only an outer
     bound of the surface (facial hair stands in front of the skin): a pair there counts only
     while the model lies outside the target, along the model's outward normal. Stops when the
-    mean data -> model residual changes by less than ``tol`` (relative) or after ``iterations``
+    mean data -> model residual changes by less than ``tol`` (relative), measured from the last
+    step or predicted for this one by its linearisation (which spares the closest points of a
+    step that would only confirm it), or after ``iterations``
     (with ``outer_bound``: after ``iterations``; that mean settles before the bounded region does).
     Before those, ``coarse_iterations`` steps pair only every ``coarse_stride``-th target sample
     (weighted ``coarse_stride`` x), at that fraction of the cost: the first steps move the model
@@ -276,7 +285,9 @@ def fit(mean: np.ndarray, basis: np.ndarray, triangles: np.ndarray, target: Targ
         T = _twist(d[k:k + 6], o) @ T
         for g in range(1, free + 1):
             D[g] = _twist(d[k + 6 * g:k + 6 * g + 6], o) @ D[g]
-        if ob is None and len(history) >= 3 and it > nc and abs(history[-2] - history[-1]) < tol * history[-1]:
+        if ob is None and len(history) >= 3 and it > nc and (
+                abs(history[-2] - history[-1]) < tol * history[-1]
+                or abs(history[-1] - _predicted_mm(S2, P2, Bf, d, r2)) < tol * history[-1]):
             break
     return SurfaceFit(c, T, it + 1, history, {"model_to_data": int(keep.sum()), "data_to_model": int(keep2.sum())},
                       D)
