@@ -459,14 +459,19 @@ def _write_fault(path: Path, nbytes: int) -> str | None:
     return None
 
 
-def exr_shape(path: str | Path) -> tuple[int, int, int]:
-    """(height, width, channels) of an EXR from its header (no pixels read)."""
+def _open_exr(path: Path):
+    """OpenImageIO's reader of ``path``; a file it cannot open is the InputError naming it."""
     import OpenImageIO as oiio
 
-    path = Path(path)
     inp = oiio.ImageInput.open(str(path))
     if inp is None:
         raise InputError(path, f"cannot be read as EXR ({oiio.geterror().strip() or 'missing or corrupt'})")
+    return inp
+
+
+def exr_shape(path: str | Path) -> tuple[int, int, int]:
+    """(height, width, channels) of an EXR from its header (no pixels read)."""
+    inp = _open_exr(Path(path))
     try:
         spec = inp.spec()
         return spec.height, spec.width, spec.nchannels
@@ -481,9 +486,7 @@ def read_exr(path: str | Path, rows: tuple[int, int] | None = None) -> np.ndarra
     import OpenImageIO as oiio
 
     path = Path(path)
-    inp = oiio.ImageInput.open(str(path))
-    if inp is None:
-        raise InputError(path, f"cannot be read as EXR ({oiio.geterror().strip() or 'missing or corrupt'})")
+    inp = _open_exr(path)
     try:
         spec = inp.spec()
         if rows is None or spec.tile_width:
