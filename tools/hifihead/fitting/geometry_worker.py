@@ -212,7 +212,9 @@ def _work(conn, stage_end, model_dir: Path, s: Settings) -> None:
     stage_end.close()          # this process's copy of the stage's end: EOF when the stage closes it
     try:
         t0 = time.perf_counter()
-        from . import depth_refine, vertex_refine  # noqa: F401 - Open3D's import, while the stage reads
+        # Open3D's import, while the stage reads; the vertex refinement's (scipy.sparse.linalg)
+        # waits for the Gauss-Newton's result, beside the stage's appearance fit
+        from . import depth_refine  # noqa: F401
         t1 = time.perf_counter()
         msg = conn.recv()
         if msg[0] != "inputs":
