@@ -131,8 +131,9 @@ def pipeline(a) -> None:
         before = machine_reference()
         t = time.perf_counter()
         runs.append([run_stage(rule, cmd) for rule, cmd in jobs])
+        wall = time.perf_counter() - t
         references.append((before + machine_reference()) / 2)      # before and after: the run's moment
-        print(f"run {i + 1}/{a.runs}: {time.perf_counter() - t:.1f} s wall, "
+        print(f"run {i + 1}/{a.runs}: {wall:.1f} s wall, "
               f"{sum(s.cpu_s for s in runs[-1]):.1f} s CPU (machine reference {references[-1]:.3f} s)", flush=True)
         _record(results / "bench_pipeline.json", a.capture, jobs, runs, references)   # kept if a later run fails
 
