@@ -62,7 +62,8 @@ def transfer(albedo: np.ndarray, delit: np.ndarray, covered: np.ndarray, labels:
     kept as it is (clipped to [0, 1]; not through the sRGB round trip, whose last bit depends on
     the CPU's power function). Returns (H, H, 3) float32 linear."""
     h = albedo.shape[0]
-    a = srgb_encode(np.clip(albedo, 0, 1)).astype(np.float32)
+    fit = np.clip(albedo, 0, 1)
+    a = srgb_encode(fit).astype(np.float32)
     d = srgb_encode(np.clip(cv2.resize(np.ascontiguousarray(delit, np.float32), (h, h), interpolation=cv2.INTER_LINEAR),
                             0, 1)).astype(np.float32)
     seen = cv2.resize(np.asarray(covered, np.uint8), (h, h), interpolation=cv2.INTER_NEAREST) > 0
@@ -73,7 +74,7 @@ def transfer(albedo: np.ndarray, delit: np.ndarray, covered: np.ndarray, labels:
     k = gain_map(labels, names, keep)[..., None]
     out = a2 + fine * (a - a1) + k * (a1 - a2) + c * (cv2.GaussianBlur(d, (0, 0), s1) - cv2.GaussianBlur(d, (0, 0), s2))
     charts = (labels != OUTSIDE)[..., None]
-    return np.where(charts, srgb_decode(np.clip(out, 0, 1)), np.clip(albedo, 0, 1)).astype(np.float32)
+    return np.where(charts, srgb_decode(np.clip(out, 0, 1)), fit).astype(np.float32)
 
 
 def smooth_normals(normal: np.ndarray, sigma: float = NORMAL_SIGMA) -> np.ndarray:
