@@ -34,7 +34,7 @@ the DAG, no job) is printed beside it, and each job's start and end (its log fil
 last write, from the command's spawn): Snakemake's own time before the first job and after the
 last. Before and after each run the machine's reference workload (``benchlib.machine_reference``:
 a fixed single-threaded computation's CPU seconds) is timed, their mean printed and recorded:
-this machine's speed changes by ~30 % within minutes, CPU seconds included, which the load
+this machine's speed changes by 30-50 % within the hour, CPU seconds included, which the load
 average does not show.
 
 ``--configfile FILE`` is handed to every Snakemake call (merged over config.yaml): a file that
@@ -66,7 +66,7 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "scripts"))
-from benchlib import machine_reference, measure_command  # noqa: E402
+from benchlib import measure_command, with_reference  # noqa: E402
 
 # the per-capture rules in a DAG order (everything downstream of the models)
 RULES = ["ingest", "select_frames", "fit_init", "optimize", "regional_fit", "refine_maps",
@@ -119,6 +119,12 @@ def run_stage(rule: str, command: str) -> StageRun:
     return StageRun(rule, m.wall_s, m.cpu_s, m.startup_s, m.rss_mb, m.load)
 
 
+def run_chain(jobs: list[tuple[str, str]]) -> tuple[list[StageRun], float]:
+    """Each job once, one after another: their runs and the chain's wall seconds."""
+    t = time.perf_counter()
+    return [run_stage(rule, cmd) for rule, cmd in jobs], time.perf_counter() - t
+
+
 def pipeline(a) -> None:
     results = a.results.resolve()
     shutil.rmtree(results / a.capture, ignore_errors=True)    # else the dry run skips what exists
@@ -128,11 +134,9 @@ def pipeline(a) -> None:
     references: list[float] = []
     for i in range(a.runs):
         shutil.rmtree(results / a.capture, ignore_errors=True)
-        before = machine_reference()
-        t = time.perf_counter()
-        runs.append([run_stage(rule, cmd) for rule, cmd in jobs])
-        wall = time.perf_counter() - t
-        references.append((before + machine_reference()) / 2)      # before and after: the run's moment
+        (stages, wall), ref = with_reference(lambda: run_chain(jobs))
+        runs.append(stages)
+        references.append(ref)
         print(f"run {i + 1}/{a.runs}: {wall:.1f} s wall, "
               f"{sum(s.cpu_s for s in runs[-1]):.1f} s CPU (machine reference {references[-1]:.3f} s)", flush=True)
         _record(results / "bench_pipeline.json", a.capture, jobs, runs, references)   # kept if a later run fails
@@ -166,10 +170,8 @@ def dag(a) -> None:
         shutil.rmtree(results / a.capture, ignore_errors=True)
         quiet = " > /dev/null 2>&1"     # Snakemake's job listing; its logs: logs/CAPTURE/*.log
         dry = measure_command(["bash", "-c", shlex.join([cmd[0], "-n", *cmd[1:]]) + quiet], cwd=REPO)
-        ref = machine_reference()
-        t0 = time.time()
-        m = measure_command(["bash", "-c", shlex.join(cmd) + quiet], cwd=REPO)
-        ref = (ref + machine_reference()) / 2          # before and after: the run's moment
+        (t0, m), ref = with_reference(lambda: (time.time(), measure_command(["bash", "-c", shlex.join(cmd) + quiet],
+                                                                            cwd=REPO)))
         if m.returncode != 0 or dry.returncode != 0:
             sys.exit(f"snakemake failed ({m.returncode}): {' '.join(cmd)}")
         jobs = job_timeline(REPO / "logs" / a.capture, t0)

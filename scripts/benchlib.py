@@ -77,7 +77,7 @@ def measure_command(cmd: list[str], cwd: Path | None = None) -> Measured:
 # A fixed single-threaded workload of the kinds the stages run (BLAS products, a sort, array
 # arithmetic, interpreted Python), timed in a fresh interpreter: the machine's speed at that
 # moment, so that runs made minutes apart can be told apart by more than the load average
-# (this machine's speed changes by ~30 % within minutes, in CPU seconds too).
+# (this machine's speed changes by 30-50 % within the hour, in CPU seconds too).
 _REFERENCE = """
 import time
 import numpy as np
@@ -104,6 +104,14 @@ def machine_reference() -> float:
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
     p = subprocess.run([sys.executable, "-c", _REFERENCE], capture_output=True, text=True, env=env, check=True)
     return float(p.stdout.strip())
+
+
+def with_reference(run):
+    """``run()``'s result and the machine reference around it: the mean of one taken before and
+    one after (the run's moment)."""
+    before = machine_reference()
+    out = run()
+    return out, (before + machine_reference()) / 2
 
 
 def summary(title: str, runs: list[Run]) -> None:
